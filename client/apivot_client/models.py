@@ -1,0 +1,194 @@
+"""Wire models of the APIVOT /plan contract.
+
+These pydantic models are the contract itself: the server validates requests and serialises responses with them,
+and the client builds requests and parses responses with them. Requests reject unknown fields (a typo in a field
+name is an error, not a silently ignored option); responses ignore unknown fields so that an older client keeps
+working against a newer server.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+
+SCHEMA_VERSION = "1"
+
+# The primitive action set of the seed (appendix C.1). Keeping the names here lets every planner, the harness and
+# the parser agree on them.
+PRIMITIVE_OPS: tuple[str, ...] = ("open", "pick", "place")
+PRIMITIVE_SIGNATURES: dict[str, str] = {
+    "open": "open(obj)",
+    "pick": "pick(obj)",
+    "place": "place(obj, target, u, v)",
+}
+
+# Object names are `<category>_<id>` (the prompts say so); letters, digits and underscores.
+ObjectName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z][A-Za-z0-9_]*$", min_length=1, max_length=64)]
+Op = Literal["open", "pick", "place"]
+Mode = Literal["adaptive", "always", "never"]
+Coordinate = Annotated[float, Field(ge=0, le=1000)]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class _Response(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+
+class SceneObject(_Request):
+    """A detected object and the image position of its centre, normalised to 0-1000 on both axes."""
+
+    name: ObjectName
+    point: tuple[Coordinate, Coordinate]
+
+
+class PlanRequest(_Request):
+    """One planner call: the current observation of an episode and the goal."""
+
+    planner: Optional[str] = Field(None, max_length=128, description="Hosted planner name; default: the first loaded.")
+    goal: str = Field(..., min_length=1, max_length=4000)
+    image: str = Field(..., min_length=1, description="Base64 PNG or JPEG (a data: URL prefix is accepted).")
+    objects: list[SceneObject] = Field(..., min_length=1, max_length=256)
+    constraints: list[Annotated[str, StringConstraints(min_length=1, max_length=500)]] = Field(
+        default_factory=list, max_length=256, description="Symbolic facts, one sentence each (see the harness docs)."
+    )
+    n_arms: int = Field(1, ge=1, le=4)
+    actions: Optional[list[Op]] = Field(
+        None, min_length=1, max_length=3, description="Override of the primitive set offered to the planner."
+    )
+    mode: Mode = "adaptive"
+    max_new_tokens: int = Field(1024, ge=1, le=8192)
+    max_reasoning_tokens: Optional[int] = Field(None, ge=1, le=8192)
+    temperature: float = Field(0.0, ge=0.0, le=2.0)
+    top_p: float = Field(1.0, gt=0.0, le=1.0)
+    seed: Optional[int] = Field(None, ge=0, le=2**63 - 1)
+    request_id: Optional[str] = Field(None, min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._:\-]+$")
+    episode_id: Optional[str] = Field(None, min_length=1, max_length=128)
+    step: Optional[int] = Field(None, ge=0, le=1_000_000)
+    return_latents: bool = False
+
+    @field_validator("objects")
+    @classmethod
+    def _unique_names(cls, objects: list[SceneObject]) -> list[SceneObject]:
+        seen: set[str] = set()
+        for obj in objects:
+            key = obj.name.lower()
+            if key in seen:
+                raise ValueError(f"duplicate object name {obj.name!r}")
+            seen.add(key)
+        return objects
+
+    @field_validator("actions")
+    @classmethod
+    def _unique_ops(cls, ops: Optional[list[str]]) -> Optional[list[str]]:
+        if ops is not None and len(set(ops)) != len(ops):
+            raise ValueError("actions must not repeat a primitive")
+        return ops
+
+
+class Action(_Response):
+    """A parsed, validated primitive: open(obj) | pick(obj) | place(obj, target, u, v)."""
+
+    op: Op
+    object: str
+    target: Optional[str] = None
+    point: Optional[tuple[float, float]] = None
+
+    def __str__(self) -> str:
+        if self.op == "place":
+            u, v = (f"{c:g}" for c in self.point)  # type: ignore[union-attr]
+            return f"place({self.object}, {self.target}, {u}, {v})"
+        return f"{self.op}({self.object})"
+
+
+class InvalidAction(_Response):
+    """An answer line that did not parse or validate, with the reason. Never dropped silently."""
+
+    line: str
+    reason: str
+
+
+class TraceStep(_Response):
+    """One `Step k:` of the reasoning trace, its text with visual-thought spans removed."""
+
+    index: int
+    text: str
+    visual_thought: bool
+
+
+class Usage(_Response):
+    prompt_tokens: int = 0
+    image_tokens: int = 0
+    reasoning_tokens: int = 0  # everything generated up to and including </think> (visual-thought tokens included)
+    visual_thought_tokens: int = 0  # (K + 2) per visual thought
+    visual_thoughts: int = 0
+    answer_tokens: int = 0
+    completion_tokens: int = 0  # reasoning_tokens + answer_tokens
+
+
+class Timing(_Response):
+    queue_ms: float = 0.0
+    preprocess_ms: float = 0.0
+    prefill_ms: float = 0.0
+    decode_ms: float = 0.0
+    total_ms: float = 0.0
+
+
+class CheckpointIdentity(_Response):
+    name: str
+    hash: str
+
+
+class Latent(_Response):
+    """The latent visual state H (K x d) of one visual thought, little-endian float32, base64."""
+
+    step: Optional[int] = None
+    shape: tuple[int, int]
+    dtype: Literal["float32"] = "float32"
+    data: str
+
+
+class PlanResponse(_Response):
+    schema_version: str = SCHEMA_VERSION
+    id: str
+    planner: str
+    checkpoint: CheckpointIdentity
+    mode: Mode
+    seed: Optional[int] = None
+    trace: str
+    steps: list[TraceStep]
+    actions: list[Action]
+    invalid_actions: list[InvalidAction]
+    finish_reason: Literal["stop", "length"]
+    usage: Usage
+    timing: Timing
+    latents: Optional[list[Latent]] = None
+
+
+class PlannerInfo(_Response):
+    name: str
+    kind: str  # "model" | "fast_downward" | "random"
+    checkpoint: str
+    base_model: Optional[str] = None
+    adapter: Optional[str] = None
+    num_latent_tokens: Optional[int] = None
+    prompt_style: Optional[str] = None
+    hash: str
+
+
+class PlannersResponse(_Response):
+    planners: list[PlannerInfo]
+    default: str
+
+
+class ErrorDetail(_Response):
+    code: str
+    message: str
+    field: Optional[str] = None
+
+
+class ErrorBody(_Response):
+    error: ErrorDetail

@@ -1,0 +1,97 @@
+"""The checkpoint format: a folder holding ``planner.json`` and whatever that manifest names.
+
+A model checkpoint names its base model (a folder, relative to the checkpoint, or a hub id such as
+``Qwen/Qwen3-VL-8B-Instruct``), an optional PEFT LoRA adapter folder (``save_pretrained`` layout), the projection
+head f_phi (safetensors), K, the visual-thought token strings and the prompt style. Baselines with no neural model
+(``fast_downward``, ``random``) are checkpoints too, so one ``--checkpoint DIR`` flag serves every planner.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+MANIFEST_NAME = "planner.json"
+FORMAT = "apivot-planner/1"
+
+
+class ManifestError(ValueError):
+    """A checkpoint folder that cannot be loaded, with the reason."""
+
+
+class VisualThoughtTokens(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    start: str = "<|vt_start|>"
+    pad: str = "<|vt_pad|>"
+    end: str = "<|vt_end|>"
+
+
+class Manifest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    format: Literal["apivot-planner/1"] = FORMAT
+    name: str = Field(..., pattern=r"^[A-Za-z0-9][A-Za-z0-9._\-]*$", max_length=128)
+    kind: Literal["model", "fast_downward", "random"] = "model"
+    base_model: Optional[str] = None
+    processor: Optional[str] = None  # default: the base model's folder / hub id
+    adapter: Optional[str] = None
+    projection_head: Optional[str] = None
+    num_latent_tokens: int = Field(16, ge=1, le=256)
+    visual_thought_tokens: VisualThoughtTokens = Field(default_factory=VisualThoughtTokens)
+    prompt_style: Literal["apivot", "text"] = "apivot"
+    options: dict[str, Any] = Field(default_factory=dict)  # kind-specific settings
+    notes: Optional[str] = None
+
+    @classmethod
+    def load(cls, checkpoint_dir: str | Path) -> "Manifest":
+        path = Path(checkpoint_dir) / MANIFEST_NAME
+        if not path.is_file():
+            raise ManifestError(f"{checkpoint_dir}: no {MANIFEST_NAME} in this folder")
+        try:
+            return cls.model_validate(json.loads(path.read_text()))
+        except (json.JSONDecodeError, ValueError) as exc:
+            raise ManifestError(f"{path}: {exc}") from exc
+
+    def save(self, checkpoint_dir: str | Path) -> Path:
+        path = Path(checkpoint_dir) / MANIFEST_NAME
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.model_dump(exclude_none=True), indent=2) + "\n")
+        tmp.replace(path)
+        return path
+
+
+def resolve_ref(checkpoint_dir: str | Path, ref: str) -> str:
+    """A manifest reference as a local path when it names a folder next to the checkpoint, else as given (hub id)."""
+    local = (Path(checkpoint_dir) / ref).resolve()
+    return str(local) if local.exists() else ref
+
+
+def content_hash(checkpoint_dir: str | Path) -> str:
+    """sha256 over the checkpoint's own files and, for a local base model, that folder's files too.
+
+    A hub base model contributes only its id, since its weights are not ours to hash.
+    """
+    root = Path(checkpoint_dir).resolve()
+    digest = hashlib.sha256()
+    folders = [root]
+    manifest = Manifest.load(root)
+    for ref in (manifest.base_model, manifest.processor):
+        if ref is None:
+            continue
+        resolved = Path(resolve_ref(root, ref))
+        if resolved.exists() and resolved not in folders:
+            folders.append(resolved)
+        elif not resolved.exists():
+            digest.update(f"hub:{ref}\n".encode())
+    for folder in folders:
+        for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+            digest.update(str(path.relative_to(folder)).encode() + b"\0")
+            with path.open("rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    digest.update(block)
+    return digest.hexdigest()[:16]

@@ -1,0 +1,143 @@
+"""The seed's two planning prompts (appendix D.2), filled from a request.
+
+``apivot`` is the APIVOT planning prompt (a ``<think>`` trace with visual thoughts, then an ``<answer>``);
+``text`` is the text-only VLM prompt (reasoning, then ``Answer:``). The wording is the seed's, kept verbatim so a
+model trained here and the seed's baselines see the same instructions.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+from apivot_client.models import PRIMITIVE_OPS, SceneObject
+
+from .grammar import PromptStyle, format_actions_for_prompt
+
+_HEADER = """You are given an input image of a kitchen world scene. Your task is to reason about the image and plan a sequence of actions that accomplishes the following goal:
+"{goal}".
+Respond with actions in a formal language defined by the following primitive actions: {set_of_actions}.
+Each line must contain exactly ONE action.
+
+Scene Objects:
+Objects referenced in the actions must come from the following list. Each name is formatted as '<object_category>_<instance_id>'. Each object is paired with the position of its center in the format [x, y] (normalized to 0-1000):
+{object_id_to_points}
+
+{task_constraints}
+
+Planning Guidelines:
+You are a mobile robot with {n_arms} arms. You must obey the following commonsense rules:
+1. You must have at least one empty hand before you can pick up an object.
+2. You can only take actions on objects listed above.
+3. You should aim to achieve the goal with the minimum number of actions.
+"""
+
+APIVOT_PROMPT = (
+    _HEADER
+    + """
+Answer Format:
+You must output exactly two sections:
+<think>...</think>
+<answer>...</answer>
+
+--------------------------------
+
+1) <think> section:
+
+In the <think> section, you must produce a structured planning trace as an ordered sequence of reasoning steps written in the format:
+
+Step k: ...
+
+Each step should describe the next planning subgoal required to complete the task. Each step should include reasoning about the following:
+
+1. Planning intention: State what must be decided or done next and how it contributes to achieving the goal.
+
+2. Key constraint:
+Identify the most important constraint affecting this step. Examples include:
+- spatial capacity
+- object accessibility
+- ordering dependencies
+- none
+
+3. Modality decision:
+Decide whether this step requires visual verification or whether text reasoning is sufficient.
+
+4. Justification:
+Explain WHY that modality choice is appropriate.
+
+--------------------------------
+
+Image representation rule:
+
+If visual verification is required for a step, you must emit an image representation immediately after the reasoning for that step.
+
+Correct structure example:
+
+Step 2: I need to determine whether the container still has enough space for the remaining goal objects. The key constraint is preserving sufficient free space for future placements. I need a post-action image to verify that the remaining layout will leave enough free space for the other objects to fit. <IMAGE_START><IMAGE_PAD>...<IMAGE_END>
+
+--------------------------------
+
+2) <answer> section:
+
+Output the final plan as a list of primitive actions.
+
+Requirements:
+- One action per line
+- Use only the formal primitive action language
+- Do not include reasoning here
+- The plan must be consistent with the reasoning in <think>
+
+--------------------------------
+
+Final rules:
+
+- Your output must follow EXACTLY this structure:
+<think>...</think>
+<answer>...</answer>
+
+- Do NOT include anything outside these sections.
+- Do NOT include explanations outside <think>.
+- Do NOT include reasoning inside <answer>.
+- Ensure the reasoning and plan are consistent."""
+)
+
+TEXT_PROMPT = (
+    _HEADER
+    + """
+Output Format:
+First, write step-by-step reasoning about how to complete the task, including task decomposition, subgoal setting, and action sequencing. Each step should focus on planning the next planning subgoal required to complete the task, and reasoning about what must be decided or done next and how it contributes to achieving the goal.
+
+Then, write "Answer:" on its own line, followed by the final plan as a list of actions with one action per line."""
+)
+
+TEMPLATES: dict[str, str] = {"apivot": APIVOT_PROMPT, "text": TEXT_PROMPT}
+
+
+def format_objects(objects: Sequence[SceneObject]) -> str:
+    """The prompt's {object_id_to_points}: one ``name: [x, y]`` line per object, rounded to integers."""
+    return "\n".join(f"{o.name}: [{round(o.point[0])}, {round(o.point[1])}]" for o in objects)
+
+
+def format_constraints(constraints: Sequence[str]) -> str:
+    """The prompt's {task_constraints}: a titled list, or a plain statement that there are none."""
+    if not constraints:
+        return "Task Constraints:\nnone"
+    return "Task Constraints:\n" + "\n".join(f"- {c}" for c in constraints)
+
+
+def build_prompt(
+    style: PromptStyle,
+    *,
+    goal: str,
+    objects: Sequence[SceneObject],
+    constraints: Sequence[str] = (),
+    n_arms: int = 1,
+    actions: Sequence[str] | None = None,
+) -> str:
+    """Fill one of the two templates from a request's fields."""
+    return TEMPLATES[style].format(
+        goal=goal,
+        set_of_actions=format_actions_for_prompt(actions or PRIMITIVE_OPS),
+        object_id_to_points=format_objects(objects),
+        task_constraints=format_constraints(constraints),
+        n_arms=n_arms,
+    )
