@@ -1,0 +1,170 @@
+"""One closed-loop episode, receding horizon as in the seed (§3, appendix C.1).
+
+Observe, ask the planner, execute only the first returned action, re-observe, and repeat until the task's success
+predicate holds (read from the simulator, never from the planner), the step limit is reached, or the episode's
+wall-time limit passes. A call that yields no executable action is a failed step with its reason, not a crash.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+from .planners import Episode, EpisodePlanner, PlannerReply
+from .records import EpisodeRecord, StepRecord, StepResultRecord
+
+
+@dataclass(frozen=True)
+class EpisodeLimits:
+    max_steps: Optional[int] = None  # None: 2 x the expert's plan length + 4 (issue 3, §7)
+    episode_timeout_s: float = 1800.0
+    image_size: int = 448
+
+
+def default_max_steps(expert_plan_length: int) -> int:
+    return 2 * expert_plan_length + 4
+
+
+def episode_id(suite: str, index: int, seed: int) -> str:
+    return f"{suite}/{index:05d}-s{seed}"
+
+
+def planner_seed(seed: int, index: int) -> int:
+    """The base of an episode's planner seeds: a function of (run seed, index) only, never of the worker."""
+    return seed * 100_003 + index
+
+
+def split_suite(suite: str) -> tuple[str, str]:
+    family, _, split = suite.partition("/")
+    return family, split
+
+
+def expert_plan_length(env) -> int:
+    """The length of the expert's plan from the episode's initial state (it defines the default step limit)."""
+    from sim_harness.expert import ExpertPlanner
+
+    return len(ExpertPlanner().plan(env))
+
+
+def run_episode(
+    planner: EpisodePlanner, suite: str, index: int, seed: int, limits: EpisodeLimits
+) -> tuple[EpisodeRecord, list[StepRecord]]:
+    """Run episode `index` of `suite` under run seed `seed` with `planner`; the records to log."""
+    from sim_harness.env import KitchenEnv
+    from sim_harness.suites import make_instance
+
+    started = time.monotonic()
+    instance = make_instance(suite, index, seed)
+    env = KitchenEnv(instance, image_size=limits.image_size)
+    try:
+        reference_length = expert_plan_length(env)
+        max_steps = limits.max_steps if limits.max_steps is not None else default_max_steps(reference_length)
+        episode = Episode(
+            index=index,
+            episode_id=episode_id(suite, index, seed),
+            suite=suite,
+            planner_seed=planner_seed(seed, index),
+            instance=instance,
+            env=env,
+        )
+        planner.start_episode(episode)
+        steps, failure_reason = _run_steps(planner, episode, env, max_steps, limits.episode_timeout_s, started)
+        success = failure_reason is None and bool(env.success())
+    finally:
+        env.close()
+
+    family, split = split_suite(suite)
+    responses = [s for s in steps if s.response_id is not None]
+    failures = [s.failure for s in steps if s.failure]
+    record = EpisodeRecord(
+        index=index,
+        episode_id=episode.episode_id,
+        suite=suite,
+        family=family,
+        split=split,
+        seed=seed,
+        planner_seed=episode.planner_seed,
+        success=success,
+        steps=len(steps),
+        planner_calls=len(steps),
+        failed_steps=len(failures),
+        invalid_responses=sum(1 for s in steps if s.response_id is not None and not s.returned_actions),
+        failure_reason=None if success else (failure_reason or "max_steps"),
+        last_failure=failures[-1] if failures else None,
+        max_steps=max_steps,
+        expert_plan_length=reference_length,
+        completion_tokens=sum(s.usage.completion_tokens for s in responses),
+        reasoning_tokens=sum(s.usage.reasoning_tokens for s in responses),
+        visual_thought_tokens=sum(s.usage.visual_thought_tokens for s in responses),
+        visual_thoughts=sum(s.usage.visual_thoughts for s in responses),
+        trace_steps=sum(len(s.trace_steps) for s in responses),
+        trace_steps_with_visual_thought=sum(sum(t.visual_thought for t in s.trace_steps) for s in responses),
+        server_errors=sum(s.server_errors for s in steps),
+        planner_ms=sum(s.latency_ms for s in steps),
+        wall_s=time.monotonic() - started,
+        occupancy_ratio=getattr(instance, "occupancy_ratio", None),
+        n_prerequisites=getattr(instance, "n_prerequisites", None),
+        sorting_regime=getattr(instance, "sorting_regime", None),
+        n_arms=getattr(instance, "n_arms", None),
+    )
+    return record, steps
+
+
+def _run_steps(
+    planner: EpisodePlanner, episode: Episode, env, max_steps: int, timeout_s: float, started: float
+) -> tuple[list[StepRecord], Optional[str]]:
+    """The loop itself; returns the step records and why it stopped early (None: success or the step limit)."""
+    steps: list[StepRecord] = []
+    while not env.success():
+        if len(steps) >= max_steps:
+            return steps, "max_steps"
+        if time.monotonic() - started > timeout_s:
+            return steps, "wall_time"
+        step = len(steps)
+        observation = env.observe()
+        call_started = time.perf_counter()
+        reply = planner.plan(observation, episode, step)
+        record = _step_record(episode, step, reply, (time.perf_counter() - call_started) * 1000.0)
+        action = None
+        if reply.response is not None and reply.response.actions:
+            action = reply.response.actions[0]
+            result = env.step(action)
+            record.executed_action = str(action)
+            record.result = StepResultRecord(ok=bool(result.ok), reason=result.reason)
+            if not result.ok:
+                record.failure = f"{action} failed: {result.reason}"
+        planner.record_result(episode, step, action, bool(record.result and record.result.ok))
+        record.success_after = bool(env.success())
+        steps.append(record)
+        if reply.unavailable:
+            return steps, "server_unavailable"
+    return steps, None
+
+
+def _step_record(episode: Episode, step: int, reply: PlannerReply, latency_ms: float) -> StepRecord:
+    record = StepRecord(
+        episode=episode.index,
+        episode_id=episode.episode_id,
+        step=step,
+        request_id=reply.request_id,
+        latency_ms=latency_ms,
+        server_errors=reply.server_errors,
+    )
+    response = reply.response
+    if response is None:
+        record.failure = reply.error or "the planner gave no response"
+        return record
+    record.response_id = response.id
+    record.planner = response.planner
+    record.returned_actions = [str(a) for a in response.actions]
+    record.invalid_actions = list(response.invalid_actions)
+    record.finish_reason = response.finish_reason
+    record.trace = response.trace
+    record.trace_steps = list(response.steps)
+    record.usage = response.usage
+    record.timing = response.timing.model_dump()
+    if not response.actions:
+        reasons = "; ".join(f"{i.line!r}: {i.reason}" if i.line else i.reason for i in response.invalid_actions)
+        record.failure = "no valid action" + (f" ({reasons})" if reasons else " (empty answer)")
+    return record

@@ -1,0 +1,214 @@
+"""The harness-side planner interface, and the planners the evaluator can drive through it.
+
+The closed loop talks to one small interface, EpisodePlanner: given the current observation of an episode, answer
+with the contract's own PlanResponse (or say why there is none). Every planner — a /plan endpoint through the
+client, the privileged in-process expert, and harness-side baselines — answers in that one form, so the loop, the
+logs and the report treat them all alike.
+
+Adding a harness-side planner is local: subclass EpisodePlanner, decorate it with ``@register_planner("name")``,
+build it from a PlannerConfig in ``from_config``, and make sure its module is imported by PLANNER_MODULES below.
+``python -m sim_harness eval --harness-planner name`` then runs it; planner-specific settings arrive through
+``--option key=value`` in ``PlannerConfig.options``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+import uuid
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Callable, ClassVar, Optional
+
+from apivot_client.models import CheckpointIdentity, PlanResponse, Timing, Usage
+
+if TYPE_CHECKING:  # the simulator is imported only where an episode actually runs
+    from sim_harness.env import KitchenEnv
+    from sim_harness.suites import TaskInstance
+
+
+class PlannerConfigError(ValueError):
+    """A harness-side planner that cannot be built from the given settings (unknown name, missing endpoint...)."""
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Every setting a harness-side planner may need; picklable, so each worker process builds its own planner."""
+
+    endpoint: Optional[str] = None
+    planner: Optional[str] = None  # the hosted planner's name on the endpoint; None: the server's default
+    api_key: Optional[str] = None
+    mode: str = "adaptive"  # visual-thought mode: adaptive | always | never
+    max_new_tokens: int = 1024
+    temperature: float = 0.0
+    request_timeout_s: float = 300.0
+    retries: int = 5  # attempts after the first on a server error, with exponential backoff
+    backoff_s: float = 0.5
+    options: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class Episode:
+    """What a planner may know of the episode it plans for. `env` is privileged: only the expert and privileged
+    baselines (as the seed's VLM-TAMP refiner) may read the simulator through it."""
+
+    index: int
+    episode_id: str
+    suite: str
+    planner_seed: int
+    instance: "TaskInstance"
+    env: "KitchenEnv"
+
+    def call_seed(self, step: int) -> int:
+        """The seed sent with call `step`: distinct per step, so a seeded stochastic planner does not repeat the
+        same failed answer on an unchanged observation, and fixed per (episode, step) for determinism."""
+        return (self.planner_seed * 1_000_003 + step) % (2**63)
+
+    def request_id(self, step: int) -> str:
+        return f"{self.episode_id.replace('/', '.')}.step{step}"
+
+
+@dataclass
+class PlannerReply:
+    """A planner's answer to one call: the response, or why there is none."""
+
+    response: Optional[PlanResponse]
+    request_id: Optional[str] = None
+    error: Optional[str] = None  # why there is no response (a 4xx, an unparseable request, retries exhausted)
+    unavailable: bool = False  # the planner could not be reached even after retries: the episode ends
+    server_errors: int = 0  # failed attempts that were retried before this reply
+
+
+class EpisodePlanner(ABC):
+    """A planner the closed loop can drive. Implementations must be deterministic per (episode, step)."""
+
+    kind: ClassVar[str]
+
+    @classmethod
+    @abstractmethod
+    def from_config(cls, config: PlannerConfig) -> "EpisodePlanner": ...
+
+    def describe(self) -> dict[str, Any]:
+        """What the manifest records about this planner (for an endpoint: its /planners and /version)."""
+        return {}
+
+    def label(self) -> str:
+        """The default row name of this planner's runs in reports."""
+        return self.kind
+
+    def identity(self) -> dict[str, Any]:
+        """What decides this planner's results; resuming a run whose identity changed is refused."""
+        return {"kind": self.kind}
+
+    def start_episode(self, episode: Episode) -> None:
+        """Called once before an episode's first call."""
+
+    @abstractmethod
+    def plan(self, observation: Any, episode: Episode, step: int) -> PlannerReply:
+        """Answer call `step` of `episode` for `observation` (a sim_harness.env Observation)."""
+
+    def record_result(self, episode: Episode, step: int, action: Any, ok: bool) -> None:
+        """Told after each call what the harness executed (None: nothing) and whether it succeeded."""
+
+    def close(self) -> None:
+        """Release connections."""
+
+
+PLANNERS: dict[str, type[EpisodePlanner]] = {}
+
+# Modules that register harness-side planners; imported on first lookup so that listing them stays cheap.
+PLANNER_MODULES: tuple[str, ...] = ("sim_harness.evaluation.planners",)
+
+
+def register_planner(kind: str) -> Callable[[type[EpisodePlanner]], type[EpisodePlanner]]:
+    def decorate(cls: type[EpisodePlanner]) -> type[EpisodePlanner]:
+        if kind in PLANNERS and PLANNERS[kind] is not cls:
+            raise ValueError(f"harness-side planner {kind!r} is registered twice")
+        cls.kind = kind
+        PLANNERS[kind] = cls
+        return cls
+
+    return decorate
+
+
+def planner_kinds() -> list[str]:
+    for module in PLANNER_MODULES:
+        importlib.import_module(module)
+    return sorted(PLANNERS)
+
+
+def make_planner(kind: str, config: PlannerConfig) -> EpisodePlanner:
+    """Build the harness-side planner `kind`; a clear PlannerConfigError when it is unknown or misconfigured."""
+    kinds = planner_kinds()
+    if kind not in PLANNERS:
+        raise PlannerConfigError(f"unknown harness-side planner {kind!r}; known: {', '.join(kinds)}")
+    return PLANNERS[kind].from_config(config)
+
+
+def local_response(
+    planner: str,
+    actions: list,
+    *,
+    started: float,
+    checkpoint: Optional[CheckpointIdentity] = None,
+    mode: str = "never",
+    trace: str = "",
+    steps: Optional[list] = None,
+    usage: Optional[Usage] = None,
+) -> PlanResponse:
+    """A PlanResponse for a planner that runs inside the harness (no server): real timing, given usage."""
+    total_ms = (time.perf_counter() - started) * 1000.0
+    return PlanResponse(
+        id=f"local-{uuid.uuid4().hex[:12]}",
+        planner=planner,
+        checkpoint=checkpoint or CheckpointIdentity(name=planner, hash="harness"),
+        mode=mode,
+        trace=trace,
+        steps=steps or [],
+        actions=actions,
+        invalid_actions=[],
+        finish_reason="stop",
+        usage=usage or Usage(),
+        timing=Timing(decode_ms=total_ms, total_ms=total_ms),
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The expert: privileged, in-process
+
+
+@register_planner("expert")
+class ExpertEpisodePlanner(EpisodePlanner):
+    """The harness's expert planner behind the same loop. It plans once from the simulator state and hands out
+    the rest of that plan; when an action fails or the plan runs out early, it plans again from the current state."""
+
+    def __init__(self) -> None:
+        from sim_harness.expert import ExpertPlanner
+
+        self._expert = ExpertPlanner()
+        self._remaining: list = []
+
+    @classmethod
+    def from_config(cls, config: PlannerConfig) -> "ExpertEpisodePlanner":
+        return cls()
+
+    def describe(self) -> dict[str, Any]:
+        return {"planner": "expert", "privileged": True}
+
+    def start_episode(self, episode: Episode) -> None:
+        self._remaining = []
+
+    def plan(self, observation: Any, episode: Episode, step: int) -> PlannerReply:
+        started = time.perf_counter()
+        if not self._remaining:
+            try:
+                self._remaining = list(self._expert.plan(episode.env))
+            except Exception as exc:  # the expert's own failure is this step's failure, not the run's
+                return PlannerReply(response=None, error=f"expert found no plan: {exc}")
+        return PlannerReply(response=local_response("expert", list(self._remaining), started=started))
+
+    def record_result(self, episode: Episode, step: int, action: Any, ok: bool) -> None:
+        if ok and self._remaining:
+            self._remaining.pop(0)
+        else:
+            self._remaining = []

@@ -1,0 +1,227 @@
+"""A whole evaluation run: N episodes of one suite with one planner, in a pool of worker processes, logged to a
+resumable run folder with a live progress bar.
+
+Each worker process owns its own planner and builds a fresh PyBullet DIRECT env per episode, and an episode's
+result depends only on (suite, index, seed, planner), so results are the same whatever the worker count. Only the
+main process writes the run folder.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import subprocess
+import sys
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterator, Optional
+
+from tqdm import tqdm
+
+from .loop import EpisodeLimits, run_episode, split_suite
+from .planners import EpisodePlanner, PlannerConfig, make_planner
+from .records import EpisodeRecord, Manifest, StepRecord
+from .runlog import RunFolder, now_iso
+from .stats import summarize
+
+# Config entries that decide an episode's result; a run folder is resumed only when they are unchanged.
+RESULT_KEYS = (
+    "suite",
+    "seed",
+    "harness_planner",
+    "planner_identity",
+    "mode",
+    "max_new_tokens",
+    "temperature",
+    "max_steps",
+    "episode_timeout_s",
+    "image_size",
+    "options",
+)
+
+
+class EvalError(Exception):
+    """A run that cannot start as configured; the message says what to change."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    suite: str
+    episodes: int
+    out: Path
+    seed: int = 0
+    workers: int = 1
+    resume: bool = False
+    harness_planner: str = "endpoint"
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    limits: EpisodeLimits = field(default_factory=EpisodeLimits)
+    label: Optional[str] = None
+    progress: bool = True
+
+
+def git_state() -> dict:
+    """The commit of the code that ran (and whether the work tree differed from it)."""
+    repo = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=repo, capture_output=True, text=True, timeout=30, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit, "dirty": bool(dirty)}
+
+
+def _check_suite(suite: str) -> None:
+    from sim_harness.suites import SUITES
+
+    if suite not in SUITES:
+        raise EvalError(f"unknown suite {suite!r}; known: {', '.join(sorted(SUITES))}")
+
+
+def _manifest(config: EvalConfig, planner: EpisodePlanner) -> Manifest:
+    stamp = now_iso()
+    family, split = split_suite(config.suite)
+    return Manifest(
+        kind=config.harness_planner,
+        label=config.label or planner.label(),
+        config={
+            "suite": config.suite,
+            "family": family,
+            "split": split,
+            "episodes": config.episodes,
+            "seed": config.seed,
+            "workers": config.workers,
+            "harness_planner": config.harness_planner,
+            "planner_identity": planner.identity(),
+            "endpoint": config.planner.endpoint,
+            "planner": config.planner.planner,
+            "mode": config.planner.mode,
+            "max_new_tokens": config.planner.max_new_tokens,
+            "temperature": config.planner.temperature,
+            "request_timeout_s": config.planner.request_timeout_s,
+            "retries": config.planner.retries,
+            "options": dict(config.planner.options),
+            **asdict(config.limits),
+        },
+        git=git_state(),
+        planner_info=planner.describe(),
+        created=stamp,
+        updated=stamp,
+    )
+
+
+def run_summary(manifest: Manifest, episodes: list[EpisodeRecord], planned: int) -> dict:
+    """summary.json: the figures of the finished episodes and whether the run is complete."""
+    done = {e.index for e in episodes}
+    return {
+        "label": manifest.label,
+        "kind": manifest.kind,
+        "suite": manifest.config["suite"],
+        "family": manifest.config["family"],
+        "split": manifest.config["split"],
+        "episodes_planned": planned,
+        "complete": all(i in done for i in range(planned)),
+        **summarize(sorted(episodes, key=lambda e: e.index)),
+    }
+
+
+def run_eval(config: EvalConfig) -> dict:
+    """Run (or resume) an evaluation; returns its summary. Interrupting it loses only the episodes in flight."""
+    if config.episodes < 1:
+        raise EvalError(f"--episodes must be >= 1, got {config.episodes}")
+    if config.workers < 1:
+        raise EvalError(f"--workers must be >= 1, got {config.workers}")
+    _check_suite(config.suite)
+    planner = make_planner(config.harness_planner, config.planner)
+    try:
+        manifest = _manifest(config, planner)
+        run = RunFolder(config.out)
+        with run:
+            finished = run.open(manifest, resume=config.resume, result_keys=RESULT_KEYS)
+            todo = [i for i in range(config.episodes) if i not in finished]
+            episodes = list(finished.values())
+            bar = tqdm(
+                total=config.episodes,
+                initial=config.episodes - len(todo),
+                desc=f"{manifest.label} {config.suite}",
+                unit="ep",
+                disable=not config.progress,
+                file=sys.stderr,
+            )
+            try:
+                results = (
+                    _run_inline(planner, config, todo)
+                    if config.workers == 1 or len(todo) <= 1
+                    else _run_pool(config, todo)
+                )
+                for record, steps in results:
+                    run.append(record, steps)
+                    episodes.append(record)
+                    run.write_summary(run_summary(manifest, episodes, config.episodes))
+                    bar.update(1)
+                    bar.set_postfix(success=f"{sum(e.success for e in episodes)}/{len(episodes)}")
+            finally:
+                bar.close()
+                summary = run_summary(manifest, episodes, config.episodes)
+                run.write_summary(summary)
+                run.update_manifest(manifest)
+        return summary
+    finally:
+        planner.close()
+
+
+def _run_inline(
+    planner: EpisodePlanner, config: EvalConfig, todo: list[int]
+) -> Iterator[tuple[EpisodeRecord, list[StepRecord]]]:
+    for index in todo:
+        yield run_episode(planner, config.suite, index, config.seed, config.limits)
+
+
+# -- worker processes
+
+_worker_planner: Optional[EpisodePlanner] = None
+
+
+def _init_worker(kind: str, planner_config: PlannerConfig) -> None:
+    global _worker_planner
+    _worker_planner = make_planner(kind, planner_config)
+
+
+def _worker_episode(suite: str, index: int, seed: int, limits: EpisodeLimits):
+    assert _worker_planner is not None
+    return run_episode(_worker_planner, suite, index, seed, limits)
+
+
+def _run_pool(config: EvalConfig, todo: list[int]) -> Iterator[tuple[EpisodeRecord, list[StepRecord]]]:
+    # spawn, not fork: a forked child would inherit the parent's HTTP connections and any simulator state.
+    context = multiprocessing.get_context("spawn")
+    workers = min(config.workers, len(todo))
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=context,
+        initializer=_init_worker,
+        initargs=(config.harness_planner, config.planner),
+    ) as pool:
+        pending = iter(todo)
+        in_flight = set()
+        try:
+            # Keep only `workers` episodes in flight, so an interruption loses at most that many.
+            for index in pending:
+                in_flight.add(pool.submit(_worker_episode, config.suite, index, config.seed, config.limits))
+                if len(in_flight) >= workers:
+                    break
+            while in_flight:
+                done, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+                for future in done:
+                    yield future.result()
+                    nxt = next(pending, None)
+                    if nxt is not None:
+                        in_flight.add(pool.submit(_worker_episode, config.suite, nxt, config.seed, config.limits))
+        finally:
+            for future in in_flight:
+                future.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)

@@ -1,0 +1,77 @@
+"""The numbers a run is judged by: success with a Wilson interval, token and visual-thought means.
+
+Everything here is a pure function of episode records, so the live summary, the final summary and the report all
+compute the same figures the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from statistics import fmean
+from typing import Iterable, Optional, Sequence
+
+from .records import EpisodeRecord
+
+# Two-sided 95 %: the 0.975 quantile of the standard normal.
+Z_95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> Optional[tuple[float, float]]:
+    """The Wilson score interval for a binomial proportion; None when there are no trials.
+
+    Unlike the normal approximation it stays inside [0, 1] and is not degenerate at 0 or n successes, which is
+    where small planner runs usually are.
+    """
+    if n < 0 or not 0 <= successes <= n:
+        raise ValueError(f"need 0 <= successes <= n, got successes={successes}, n={n}")
+    if n == 0:
+        return None
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    # At 0 or n successes the bound is exactly 0 or 1; say so rather than leave rounding residue.
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
+
+
+def _mean(values: Iterable[float]) -> Optional[float]:
+    values = list(values)
+    return fmean(values) if values else None
+
+
+def visual_thought_rate(episodes: Sequence[EpisodeRecord]) -> Optional[float]:
+    """Share of reasoning-trace steps (over all planner calls) that carry a visual thought; None without traces."""
+    steps = sum(e.trace_steps for e in episodes)
+    return sum(e.trace_steps_with_visual_thought for e in episodes) / steps if steps else None
+
+
+def summarize(episodes: Sequence[EpisodeRecord]) -> dict:
+    """The summary.json figures of a set of finished episodes (any order; one suite or several)."""
+    n = len(episodes)
+    successes = sum(e.success for e in episodes)
+    calls = sum(e.planner_calls for e in episodes)
+    ci = wilson_interval(successes, n)
+    return {
+        "episodes": n,
+        "successes": successes,
+        "success_rate": successes / n if n else None,
+        "ci95": list(ci) if ci else None,
+        "mean_steps": _mean(e.steps for e in episodes),
+        "mean_steps_successful": _mean(e.steps for e in episodes if e.success),
+        "planner_calls": calls,
+        # Token usage as in the seed (§4.1): tokens of one reasoning trace, i.e. per planner call.
+        "mean_completion_tokens": sum(e.completion_tokens for e in episodes) / calls if calls else None,
+        "mean_reasoning_tokens": sum(e.reasoning_tokens for e in episodes) / calls if calls else None,
+        "mean_completion_tokens_per_episode": _mean(e.completion_tokens for e in episodes),
+        "visual_thought_rate": visual_thought_rate(episodes),
+        "mean_visual_thoughts_per_call": sum(e.visual_thoughts for e in episodes) / calls if calls else None,
+        "failed_steps": sum(e.failed_steps for e in episodes),
+        "invalid_responses": sum(e.invalid_responses for e in episodes),
+        "server_errors": sum(e.server_errors for e in episodes),
+        "failure_reasons": dict(sorted(Counter(e.failure_reason or "unknown" for e in episodes if not e.success).items())),
+        "mean_planner_ms_per_call": sum(e.planner_ms for e in episodes) / calls if calls else None,
+        "mean_episode_wall_s": _mean(e.wall_s for e in episodes),
+    }
