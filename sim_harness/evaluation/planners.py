@@ -44,6 +44,7 @@ class PlannerConfig:
     request_timeout_s: float = 300.0
     retries: int = 5  # attempts after the first on a server error, with exponential backoff
     backoff_s: float = 0.5
+    ready_timeout_s: float = 60.0  # how long to wait for a server that is still loading
     options: dict[str, str] = field(default_factory=dict)
 
 
@@ -212,3 +213,105 @@ class ExpertEpisodePlanner(EpisodePlanner):
             self._remaining.pop(0)
         else:
             self._remaining = []
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Any /plan endpoint, through the client
+
+
+@register_planner("endpoint")
+class EndpointPlanner(EpisodePlanner):
+    """A planner hosted behind POST /plan (ours, or any server speaking the contract).
+
+    Server errors (5xx, and connection failures) are retried with exponential backoff, honouring Retry-After, and
+    counted; once the retries are spent the reply says the planner is unavailable and the episode ends, to be run
+    again by --resume. A 4xx is this call's failure, with the server's message as the reason.
+    """
+
+    def __init__(self, config: PlannerConfig) -> None:
+        from apivot_client import PlannerClient, PlannerError
+
+        if not config.endpoint:
+            raise PlannerConfigError("the endpoint planner needs --endpoint URL")
+        self.config = config
+        # The client's own 503 retries are off: retries happen here, where they are counted and logged.
+        self._client = PlannerClient(
+            config.endpoint, api_key=config.api_key, timeout=config.request_timeout_s, max_retries=0
+        )
+        try:
+            self._client.wait_ready(timeout=config.ready_timeout_s)
+            self._planners = self._client.planners()
+            self._version = self._client.version()
+        except PlannerError as exc:
+            self._client.close()
+            raise PlannerConfigError(f"{config.endpoint} is not a usable planner server: {exc}") from exc
+        names = [p.name for p in self._planners.planners]
+        name = config.planner or self._planners.default
+        if name not in names:
+            self._client.close()
+            raise PlannerConfigError(f"{config.endpoint} hosts no planner {name!r}; it hosts: {', '.join(names)}")
+        self.info = next(p for p in self._planners.planners if p.name == name)
+
+    @classmethod
+    def from_config(cls, config: PlannerConfig) -> "EndpointPlanner":
+        return cls(config)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "endpoint": self.config.endpoint,
+            "planner": self.info.name,
+            "planners": self._planners.model_dump(mode="json"),
+            "version": self._version,
+        }
+
+    def label(self) -> str:
+        # The visual-thought mode only means something for model planners.
+        return f"{self.info.name} ({self.config.mode})" if self.info.kind == "model" else self.info.name
+
+    def identity(self) -> dict[str, Any]:
+        return {"kind": self.kind, "planner": self.info.name, "planner_kind": self.info.kind, "hash": self.info.hash}
+
+    def plan(self, observation: Any, episode: Episode, step: int) -> PlannerReply:
+        from apivot_client import ClientError, PlannerConnectionError, ServerError, build_request
+
+        request_id = episode.request_id(step)
+        try:
+            request = build_request(
+                observation.rgb,
+                observation.goal,
+                list(observation.objects),
+                constraints=list(observation.constraints),
+                n_arms=observation.n_arms,
+                planner=self.info.name,
+                mode=self.config.mode,
+                max_new_tokens=self.config.max_new_tokens,
+                temperature=self.config.temperature,
+                seed=episode.call_seed(step),
+                request_id=request_id,
+                episode_id=episode.episode_id,
+                step=step,
+            )
+        except ValueError as exc:  # the observation does not make a valid request (no visible object, say)
+            return PlannerReply(response=None, request_id=request_id, error=f"observation is not a valid request: {exc}")
+        server_errors = 0
+        while True:
+            try:
+                response = self._client.send(request)
+                return PlannerReply(response=response, request_id=request_id, server_errors=server_errors)
+            except ClientError as exc:
+                return PlannerReply(response=None, request_id=request_id, error=str(exc), server_errors=server_errors)
+            except (ServerError, PlannerConnectionError) as exc:
+                if server_errors >= self.config.retries:
+                    return PlannerReply(
+                        response=None,
+                        request_id=request_id,
+                        error=f"server unavailable after {server_errors + 1} attempts: {exc}",
+                        unavailable=True,
+                        server_errors=server_errors + 1,
+                    )
+                delay = self.config.backoff_s * 2**server_errors
+                time.sleep(min(30.0, max(delay, getattr(exc, "retry_after", None) or 0.0)))
+                server_errors += 1
+
+    def close(self) -> None:
+        self._client.close()

@@ -1,0 +1,158 @@
+"""The evaluator's commands: `eval`, `expert` and `report`, registered on the harness's typer app."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .loop import EpisodeLimits
+from .planners import PlannerConfig, PlannerConfigError, planner_kinds
+from .runlog import RunFolderError
+from .runner import EvalConfig, EvalError, run_eval
+
+_PLANNER_DEFAULTS = PlannerConfig()
+_LIMIT_DEFAULTS = EpisodeLimits()
+
+
+def _parse_options(pairs: List[str]) -> dict[str, str]:
+    options = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise typer.BadParameter(f"expected KEY=VALUE, got {pair!r}", param_hint="--option")
+        options[key] = value
+    return options
+
+
+def _fmt(value: Optional[float], spec: str) -> str:
+    return "—" if value is None else format(value, spec)
+
+
+def summary_line(summary: dict) -> str:
+    ci = summary["ci95"]
+    success = (
+        f"{summary['success_rate']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]" if summary["success_rate"] is not None else "—"
+    )
+    return (
+        f"{summary['label']} on {summary['suite']}: success {success} (n={summary['episodes']}"
+        f"{'' if summary['complete'] else ' of ' + str(summary['episodes_planned'])}), "
+        f"mean steps {_fmt(summary['mean_steps'], '.2f')}, "
+        f"tokens/call {_fmt(summary['mean_completion_tokens'], '.0f')}, "
+        f"visual-thought rate {_fmt(summary['visual_thought_rate'], '.1%')}, "
+        f"server errors {summary['server_errors']}"
+    )
+
+
+def _run(config: EvalConfig) -> None:
+    try:
+        summary = run_eval(config)
+    except (EvalError, PlannerConfigError, RunFolderError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    except KeyboardInterrupt:
+        typer.echo(f"\ninterrupted; finished episodes are kept in {config.out} — continue with --resume", err=True)
+        raise typer.Exit(130)
+    typer.echo(summary_line(summary))
+    typer.echo(f"wrote {config.out}/summary.json")
+
+
+def eval_command(
+    suite: str = typer.Option(..., help="Suite to run, e.g. containment/id."),
+    out: Path = typer.Option(..., help="Run folder (manifest.json, steps.jsonl, episodes.jsonl, summary.json)."),
+    endpoint: Optional[str] = typer.Option(None, help="Base URL of a /plan server, e.g. http://127.0.0.1:8000."),
+    planner: Optional[str] = typer.Option(None, help="Hosted planner name (see GET /planners); default: the server's."),
+    api_key: Optional[str] = typer.Option(None, envvar="APIVOT_API_KEY", help="Bearer key of the server."),
+    mode: str = typer.Option(_PLANNER_DEFAULTS.mode, help="Visual-thought mode: adaptive | always | never."),
+    harness_planner: str = typer.Option(
+        "endpoint", help="Harness-side planner: 'endpoint' (a /plan server), 'expert', or a registered baseline."
+    ),
+    option: List[str] = typer.Option([], help="KEY=VALUE setting for a harness-side planner; repeatable."),
+    episodes: int = typer.Option(100, help="Episodes: indices 0..N-1 of the suite."),
+    seed: int = typer.Option(0, help="Run seed; instance i is make_instance(suite, i, seed)."),
+    workers: int = typer.Option(2, help="Worker processes, each with its own PyBullet env."),
+    resume: bool = typer.Option(False, help="Continue a run folder, skipping its finished episodes."),
+    label: Optional[str] = typer.Option(None, help="Row name in reports (default: planner name and mode)."),
+    max_steps: Optional[int] = typer.Option(None, help="Step limit per episode (default: 2 x expert plan + 4)."),
+    episode_timeout_s: float = typer.Option(_LIMIT_DEFAULTS.episode_timeout_s, help="Wall-time limit per episode."),
+    image_size: int = typer.Option(_LIMIT_DEFAULTS.image_size, help="Observation image side in pixels."),
+    max_new_tokens: int = typer.Option(_PLANNER_DEFAULTS.max_new_tokens, help="Generation limit per call."),
+    temperature: float = typer.Option(_PLANNER_DEFAULTS.temperature, help="Sampling temperature (0: greedy)."),
+    request_timeout_s: float = typer.Option(_PLANNER_DEFAULTS.request_timeout_s, help="HTTP timeout per call."),
+    retries: int = typer.Option(_PLANNER_DEFAULTS.retries, help="Retries of a call on server errors (backoff)."),
+    ready_timeout_s: float = typer.Option(_PLANNER_DEFAULTS.ready_timeout_s, help="Wait for a loading server."),
+    progress: bool = typer.Option(True, help="Show the live progress bar."),
+) -> None:
+    """Closed-loop evaluation of a planner on a suite (receding horizon: execute the first action, re-observe)."""
+    if mode not in ("adaptive", "always", "never"):
+        raise typer.BadParameter(f"must be adaptive, always or never, not {mode!r}", param_hint="--mode")
+    if harness_planner not in planner_kinds():
+        raise typer.BadParameter(
+            f"unknown harness-side planner {harness_planner!r}; known: {', '.join(planner_kinds())}",
+            param_hint="--harness-planner",
+        )
+    _run(EvalConfig(
+        suite=suite,
+        episodes=episodes,
+        out=out,
+        seed=seed,
+        workers=workers,
+        resume=resume,
+        harness_planner=harness_planner,
+        planner=PlannerConfig(
+            endpoint=endpoint, planner=planner, api_key=api_key, mode=mode, max_new_tokens=max_new_tokens,
+            temperature=temperature, request_timeout_s=request_timeout_s, retries=retries,
+            ready_timeout_s=ready_timeout_s, options=_parse_options(option),
+        ),
+        limits=EpisodeLimits(max_steps=max_steps, episode_timeout_s=episode_timeout_s, image_size=image_size),
+        label=label,
+        progress=progress,
+    ))
+
+
+def expert_command(
+    suite: str = typer.Option(..., help="Suite to run, e.g. containment/id."),
+    out: Path = typer.Option(..., help="Run folder."),
+    episodes: int = typer.Option(100, help="Episodes: indices 0..N-1 of the suite."),
+    seed: int = typer.Option(0, help="Run seed."),
+    workers: int = typer.Option(2, help="Worker processes."),
+    resume: bool = typer.Option(False, help="Continue a run folder, skipping its finished episodes."),
+    label: Optional[str] = typer.Option(None, help="Row name in reports (default: expert)."),
+    max_steps: Optional[int] = typer.Option(None, help="Step limit per episode (default: 2 x expert plan + 4)."),
+    episode_timeout_s: float = typer.Option(_LIMIT_DEFAULTS.episode_timeout_s, help="Wall-time limit per episode."),
+    image_size: int = typer.Option(_LIMIT_DEFAULTS.image_size, help="Observation image side in pixels."),
+    progress: bool = typer.Option(True, help="Show the live progress bar."),
+) -> None:
+    """The privileged expert through the same closed loop, writing the same files as `eval`."""
+    _run(EvalConfig(
+        suite=suite, episodes=episodes, out=out, seed=seed, workers=workers, resume=resume,
+        harness_planner="expert", label=label, progress=progress,
+        limits=EpisodeLimits(max_steps=max_steps, episode_timeout_s=episode_timeout_s, image_size=image_size),
+    ))
+
+
+def report_command(
+    runs: List[str] = typer.Argument(..., help="Run folders, each DIR or DIR=LABEL."),
+    out: Path = typer.Option(..., help="Folder for the markdown report and its PNG plots."),
+    markdown: str = typer.Option("report.md", help="File name of the markdown report inside --out."),
+    title: str = typer.Option("Closed-loop results", help="Heading of the report."),
+    occupancy_bins: int = typer.Option(4, help="Occupancy-ratio bins of the Fig. 4 plot (quantiles)."),
+) -> None:
+    """One table over any runs and suites (one row per planner label, one column group per suite) and plots."""
+    from sim_harness.report import ReportError, write_report
+
+    try:
+        path = write_report(runs, out, markdown_name=markdown, title=title, occupancy_bins=occupancy_bins)
+    except ReportError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    typer.echo(f"wrote {path}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the evaluator's commands to the harness CLI."""
+    app.command("eval")(eval_command)
+    app.command("expert")(expert_command)
+    app.command("report")(report_command)
+

@@ -1,0 +1,360 @@
+"""`python -m sim_harness report runs/A runs/B ... --out DIR`: one results table for any runs over any suites,
+and the seed's plots.
+
+Every figure is recomputed from each run's episodes.jsonl (and steps.jsonl for the trace analysis), never copied
+from a summary, so a report of a resumed or still-running run is exact for the episodes it holds. Runs are grouped
+by label (the manifest's, or `DIR=LABEL` on the command line): one table row per label, one column group per
+suite, like the seed's Tables 1 and 3. Plots (matplotlib, PNG):
+- success_by_occupancy.png — success vs occupancy-ratio bins, one line per label (seed Fig. 4);
+- success_vs_tokens.png — success vs mean completion tokens per planner call, one point per label (seed Fig. 6);
+- visual_thoughts_by_constraint.png — for each label whose planner writes reasoning steps, how often a step is
+  identified with each constraint type and, of those, how often it carries a visual thought (seed Fig. 7).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from statistics import fmean
+from typing import Optional, Sequence
+
+import numpy as np
+
+from sim_harness.evaluation.constraint_types import CONSTRAINT_TYPES, LABELS, UNCLASSIFIED, constraint_type
+from sim_harness.evaluation.records import EpisodeRecord, Manifest
+from sim_harness.evaluation.runlog import RunFolderError, read_episodes, read_manifest, read_steps
+from sim_harness.evaluation.stats import summarize, wilson_interval
+
+FAMILY_ORDER = ("containment", "sorting", "storing_leftovers")
+SPLIT_ORDER = ("id", "long_horizon", "complex", "train")
+FAMILY_NAMES = {"containment": "Contain", "sorting": "Sort", "storing_leftovers": "Store"}
+SPLIT_NAMES = {"id": "ID", "long_horizon": "long horizon", "complex": "complex", "train": "train"}
+
+
+class ReportError(Exception):
+    """Runs that cannot be reported together as given; the message says which and why."""
+
+
+@dataclass
+class Run:
+    path: Path
+    label: str
+    suite: str
+    manifest: Manifest
+    episodes: list[EpisodeRecord]
+
+
+@dataclass
+class StepTally:
+    """Trace steps of one label by constraint type: how many, and how many carry a visual thought."""
+
+    steps: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    with_visual_thought: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+    @property
+    def total(self) -> int:
+        return sum(self.steps.values())
+
+
+def load_run(spec: str) -> Run:
+    """A run folder, `DIR` or `DIR=LABEL` (the label overrides the manifest's)."""
+    path_text, sep, label = spec.partition("=")
+    path = Path(path_text)
+    try:
+        manifest = read_manifest(path)
+        episodes = read_episodes(path)
+    except RunFolderError as exc:
+        raise ReportError(str(exc)) from exc
+    if not episodes:
+        raise ReportError(f"{path} has no finished episodes yet")
+    return Run(path, label if sep else manifest.label, manifest.config["suite"], manifest, episodes)
+
+
+def load_runs(specs: Sequence[str]) -> list[Run]:
+    runs = [load_run(spec) for spec in specs]
+    seen: dict[tuple[str, str], Path] = {}
+    for run in runs:
+        key = (run.label, run.suite)
+        if key in seen:
+            raise ReportError(
+                f"{seen[key]} and {run.path} are both {run.label!r} on {run.suite}; "
+                f"name one of them on the command line as DIR=LABEL"
+            )
+        seen[key] = run.path
+    return runs
+
+
+def _suite_key(suite: str) -> tuple:
+    family, _, split = suite.partition("/")
+    f = FAMILY_ORDER.index(family) if family in FAMILY_ORDER else len(FAMILY_ORDER)
+    s = SPLIT_ORDER.index(split) if split in SPLIT_ORDER else len(SPLIT_ORDER)
+    return f, family, s, split
+
+
+def suite_title(suite: str) -> str:
+    family, _, split = suite.partition("/")
+    return f"{FAMILY_NAMES.get(family, family)} {SPLIT_NAMES.get(split, split)}".strip()
+
+
+def _labels(runs: Sequence[Run]) -> list[str]:
+    return list(dict.fromkeys(run.label for run in runs))
+
+
+def _fmt(value: Optional[float], spec: str, missing: str = "—") -> str:
+    return missing if value is None else format(value, spec)
+
+
+def success_cell(summary: dict) -> str:
+    lo, hi = summary["ci95"]
+    return f"{summary['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] (n={summary['episodes']})"
+
+
+def results_table(runs: Sequence[Run]) -> str:
+    """The main table: per label, average success over the suites and, per suite, success with its 95 % Wilson
+    interval, mean completion tokens per call and the visual-thought rate."""
+    suites = sorted({run.suite for run in runs}, key=_suite_key)
+    by_cell = {(run.label, run.suite): summarize(run.episodes) for run in runs}
+    header = ["Planner", "Avg success"]
+    for suite in suites:
+        title = suite_title(suite)
+        header += [f"{title}: success (95 % CI)", f"{title}: tokens", f"{title}: VT rate"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for label in _labels(runs):
+        cells = [by_cell.get((label, suite)) for suite in suites]
+        # Like the seed's "Avg": the mean of per-suite success rates, shown only for rows that cover every suite.
+        avg = fmean(c["success_rate"] for c in cells) if all(cells) and len(suites) > 1 else None
+        row = [label, _fmt(avg, ".3f") if len(suites) > 1 else "—"]
+        for cell in cells:
+            if cell is None:
+                row += ["—", "—", "—"]
+            else:
+                row += [
+                    success_cell(cell),
+                    _fmt(cell["mean_completion_tokens"], ".0f"),
+                    _fmt(cell["visual_thought_rate"], ".1%"),
+                ]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def details_table(runs: Sequence[Run]) -> str:
+    """One row per run folder: what ran and how episodes ended."""
+    header = ["Run", "Planner", "Suite", "Episodes", "Mean steps", "Calls", "Invalid responses", "Server errors",
+              "ms / call", "Failures"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for run in sorted(runs, key=lambda r: (_labels(runs).index(r.label), _suite_key(r.suite))):
+        s = summarize(run.episodes)
+        planned = run.manifest.config.get("episodes", s["episodes"])
+        failures = ", ".join(f"{k} {v}" for k, v in s["failure_reasons"].items()) or "—"
+        lines.append("| " + " | ".join([
+            f"`{run.path.name}`", run.label, run.suite, f"{s['episodes']}/{planned}", _fmt(s["mean_steps"], ".2f"),
+            str(s["planner_calls"]), str(s["invalid_responses"]), str(s["server_errors"]),
+            _fmt(s["mean_planner_ms_per_call"], ".0f"), failures,
+        ]) + " |")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Plots
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only; never a window
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    """Save through a temporary name, so an interrupted report never leaves a half-written PNG in place."""
+    plt = _pyplot()
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def occupancy_bin_edges(runs: Sequence[Run], n_bins: int) -> Optional[np.ndarray]:
+    """Quantile edges over every episode's occupancy ratio, so each bin holds data; None without ratios."""
+    ratios = np.array([e.occupancy_ratio for r in runs for e in r.episodes if e.occupancy_ratio is not None])
+    if ratios.size == 0:
+        return None
+    edges = np.unique(np.round(np.quantile(ratios, np.linspace(0, 1, n_bins + 1)), 2))
+    if edges.size < 2:
+        edges = np.array([ratios.min(), ratios.max() + 1e-9])
+    edges[0], edges[-1] = min(edges[0], ratios.min()), max(edges[-1], ratios.max())
+    return edges
+
+
+def _bin_index(value: float, edges: np.ndarray) -> int:
+    return int(min(max(np.searchsorted(edges, value, side="right") - 1, 0), len(edges) - 2))
+
+
+def plot_success_by_occupancy(runs: Sequence[Run], path: Path, n_bins: int = 4) -> bool:
+    edges = occupancy_bin_edges(runs, n_bins)
+    if edges is None:
+        return False
+    plt = _pyplot()
+
+    n = len(edges) - 1
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    x = np.arange(n)
+    labels = _labels(runs)
+    for k, label in enumerate(labels):
+        counts = np.zeros((n, 2), dtype=int)  # successes, episodes
+        for run in runs:
+            if run.label != label:
+                continue
+            for e in run.episodes:
+                if e.occupancy_ratio is not None:
+                    b = _bin_index(e.occupancy_ratio, edges)
+                    counts[b] += (int(e.success), 1)
+        keep = counts[:, 1] > 0
+        rates = np.where(keep, counts[:, 0] / np.maximum(counts[:, 1], 1), np.nan)
+        intervals = [wilson_interval(int(s), int(t)) or (np.nan, np.nan) for s, t in counts]
+        err = np.array([[r - lo, hi - r] for r, (lo, hi) in zip(rates, intervals)]).T
+        offset = (k - (len(labels) - 1) / 2) * 0.06
+        ax.errorbar(x[keep] + offset, rates[keep], yerr=err[:, keep], marker="o", capsize=3, label=label)
+    ax.set_xticks(x, [f"{edges[i]:.2f}–{edges[i + 1]:.2f}" for i in range(n)])
+    ax.set_xlabel("occupancy ratio (task objects' footprint ÷ free target area)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("Success by occupancy ratio (95 % Wilson intervals)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+    return True
+
+
+def plot_success_vs_tokens(runs: Sequence[Run], path: Path) -> None:
+    plt = _pyplot()
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for label in _labels(runs):
+        s = summarize([e for r in runs if r.label == label for e in r.episodes])
+        tokens = s["mean_completion_tokens"] or 0.0
+        lo, hi = s["ci95"]
+        ax.errorbar([tokens], [s["success_rate"]], yerr=[[s["success_rate"] - lo], [hi - s["success_rate"]]],
+                    marker="o", capsize=3, label=label)
+        ax.annotate(label, (tokens, s["success_rate"]), textcoords="offset points", xytext=(6, 4), fontsize=8)
+    ax.set_xlabel("mean completion tokens per planner call")
+    ax.set_ylabel("success rate (all reported suites)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("Success vs reasoning cost")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def tally_constraint_types(runs: Sequence[Run]) -> dict[str, StepTally]:
+    """Per label, every reasoning step of every planner call, by the constraint type its text names."""
+    tallies: dict[str, StepTally] = {}
+    for run in runs:
+        finished = {e.index for e in run.episodes}
+        for step in read_steps(run.path):
+            if step.episode not in finished:
+                continue  # steps of an episode that had not finished when the report was written
+            for trace_step in step.trace_steps:
+                tally = tallies.setdefault(run.label, StepTally())
+                kind = constraint_type(trace_step.text)
+                tally.steps[kind] += 1
+                tally.with_visual_thought[kind] += trace_step.visual_thought
+    return {label: t for label, t in tallies.items() if t.total}
+
+
+def plot_visual_thoughts_by_constraint(tallies: dict[str, StepTally], path: Path) -> None:
+    plt = _pyplot()
+
+    kinds = list(CONSTRAINT_TYPES) + ([UNCLASSIFIED] if any(t.steps.get(UNCLASSIFIED) for t in tallies.values()) else [])
+    fig, axes = plt.subplots(1, len(tallies), figsize=(4.8 * len(tallies), 4.2), squeeze=False, sharey=True)
+    x = np.arange(len(kinds))
+    for ax, (label, tally) in zip(axes[0], tallies.items()):
+        identified = [tally.steps.get(k, 0) / tally.total for k in kinds]
+        with_vt = [tally.with_visual_thought.get(k, 0) / tally.steps[k] if tally.steps.get(k) else 0.0 for k in kinds]
+        ax.bar(x - 0.2, identified, 0.4, color="tab:blue", label="share of steps with this constraint")
+        ax.bar(x + 0.2, with_vt, 0.4, color="tab:green", label="of those, share with a visual thought")
+        ax.set_xticks(x, [LABELS[k] for k in kinds], rotation=25, ha="right", fontsize=8)
+        ax.set_title(f"{label} ({tally.total} steps)", fontsize=9)
+        ax.set_ylim(0, 1.05)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("share")
+    axes[0][0].legend(fontsize=7, loc="upper left")
+    fig.suptitle("Visual-thought use by constraint type")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def constraint_table(tallies: dict[str, StepTally]) -> str:
+    kinds = list(CONSTRAINT_TYPES) + [UNCLASSIFIED]
+    header = ["Planner", "Steps"] + [LABELS[k] for k in kinds]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for label, t in tallies.items():
+        cells = []
+        for k in kinds:
+            n = t.steps.get(k, 0)
+            cells.append(f"{n / t.total:.1%} ({t.with_visual_thought.get(k, 0) / n:.0%} VT)" if n else "—")
+        lines.append("| " + " | ".join([label, str(t.total)] + cells) + " |")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def write_report(
+    specs: Sequence[str], out: Path, *, markdown_name: str = "report.md", title: str = "Closed-loop results",
+    occupancy_bins: int = 4,
+) -> Path:
+    """Write the markdown report and its plots into `out`; returns the markdown file's path."""
+    if not specs:
+        raise ReportError("give at least one run folder")
+    runs = load_runs(specs)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = [
+        f"# {title}",
+        "",
+        "Success is the share of episodes whose goal holds in the simulator at the end, with its 95 % Wilson "
+        "interval and episode count; *tokens* is the mean number of completion tokens (reasoning trace, visual "
+        "thoughts and answer) per planner call; *VT rate* is the share of reasoning-trace steps that carry a "
+        "visual thought (— for planners that write no trace). *Avg success* is the mean over the table's suites, "
+        "for rows that have all of them.",
+        "",
+        results_table(runs),
+        "",
+        "## Runs",
+        "",
+        details_table(runs),
+        "",
+        "## Plots",
+        "",
+    ]
+    if plot_success_by_occupancy(runs, out / "success_by_occupancy.png", occupancy_bins):
+        parts += ["![Success by occupancy ratio](success_by_occupancy.png)", ""]
+    else:
+        parts += ["(No run records occupancy ratios, so there is no occupancy plot.)", ""]
+    plot_success_vs_tokens(runs, out / "success_vs_tokens.png")
+    parts += ["![Success vs tokens](success_vs_tokens.png)", ""]
+    tallies = tally_constraint_types(runs)
+    if tallies:
+        plot_visual_thoughts_by_constraint(tallies, out / "visual_thoughts_by_constraint.png")
+        parts += [
+            "### Visual-thought use by constraint type",
+            "",
+            "Every reasoning step of every planner call, typed by the constraint its text names (the sentence "
+            "naming the key constraint when there is one); each cell is the share of steps of that type and, in "
+            "brackets, the share of those with a visual thought.",
+            "",
+            constraint_table(tallies),
+            "",
+            "![Visual-thought use by constraint type](visual_thoughts_by_constraint.png)",
+            "",
+        ]
+    path = out / markdown_name
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("\n".join(parts), encoding="utf-8")
+    tmp.replace(path)
+    return path

@@ -1,0 +1,90 @@
+"""The report over run folders: one row per label, one column group per suite, exact figures, the seed's plots."""
+
+from __future__ import annotations
+
+import pytest
+from PIL import Image
+
+from apivot_client.models import TraceStep, Usage
+from sim_harness.evaluation.records import EpisodeRecord, Manifest, StepRecord
+from sim_harness.evaluation.runlog import RunFolder
+from sim_harness.evaluation.stats import wilson_interval
+from sim_harness.report import ReportError, results_table, load_runs, write_report
+
+OPEN_STEP = "I open minifridge_1. The key constraint is an ordering dependency: the door must be open first."
+TIGHT_STEP = "I place bowl_1 inside minifridge_1. The key constraint is spatial capacity: it needs half the free space."
+LOOSE_STEP = "I place bowl_2 inside minifridge_1. No real constraint applies here, since there is room to spare."
+
+
+def make_run(path, label, suite, outcomes, *, tokens=0, vt_steps=None, occupancy=None, kind="endpoint"):
+    """A run folder whose episode i succeeded iff outcomes[i]; each episode made one planner call."""
+    family, _, split = suite.partition("/")
+    manifest = Manifest(kind=kind, label=label, config={"suite": suite, "seed": 0, "episodes": len(outcomes)},
+                        created="t", updated="t")
+    with RunFolder(path) as run:
+        run.open(manifest, resume=False, result_keys=("suite",))
+        for i, ok in enumerate(outcomes):
+            trace = vt_steps or []
+            steps = [StepRecord(episode=i, episode_id=f"{suite}/{i}", step=0, response_id=f"r{i}",
+                                returned_actions=["open(minifridge_1)"], executed_action="open(minifridge_1)",
+                                trace_steps=trace, usage=Usage(completion_tokens=tokens))]
+            run.append(EpisodeRecord(
+                index=i, episode_id=f"{suite}/{i}", suite=suite, family=family, split=split, seed=0, planner_seed=i,
+                success=ok, steps=1, planner_calls=1, failed_steps=0 if ok else 1, invalid_responses=0,
+                failure_reason=None if ok else "max_steps", max_steps=6, completion_tokens=tokens,
+                trace_steps=len(trace), trace_steps_with_visual_thought=sum(t.visual_thought for t in trace),
+                occupancy_ratio=None if occupancy is None else occupancy[i],
+            ), steps)
+    return path
+
+
+def test_one_table_row_per_label_and_one_column_group_per_suite(tmp_path):
+    trace = [TraceStep(index=1, text=OPEN_STEP, visual_thought=False),
+             TraceStep(index=2, text=TIGHT_STEP, visual_thought=True),
+             TraceStep(index=3, text=LOOSE_STEP, visual_thought=False)]
+    a = make_run(tmp_path / "a", "apivot (adaptive)", "containment/id", [True] * 7 + [False] * 3, tokens=250,
+                 vt_steps=trace, occupancy=[0.1 * i for i in range(10)])
+    b = make_run(tmp_path / "b", "apivot (adaptive)", "sorting/id", [True, False, False, False], tokens=150,
+                 vt_steps=trace, occupancy=[0.2, 0.4, 0.6, 0.8])
+    c = make_run(tmp_path / "c", "expert", "containment/id", [True] * 5, kind="expert", occupancy=[0.5] * 5)
+    report = write_report([str(c), str(a), str(b)], tmp_path / "out", markdown_name="results.md")
+    text = report.read_text()
+    table = [line for line in text.splitlines() if line.startswith("| ")]
+    header, expert_row, apivot_row = table[0], table[1], table[2]
+    assert header.startswith("| Planner | Avg success | Contain ID: success (95 % CI) | Contain ID: tokens")
+    assert header.index("Contain ID") < header.index("Sort ID")  # families in the seed's order
+    lo, hi = wilson_interval(7, 10)
+    assert f"0.700 [{lo:.3f}, {hi:.3f}] (n=10)" in apivot_row
+    assert "| 0.475 |" in apivot_row  # (0.7 + 0.25) / 2 over the two suites it covers
+    assert "| 250 |" in apivot_row and "| 150 |" in apivot_row
+    assert "33.3%" in apivot_row  # one step in three carries a visual thought
+    assert expert_row.startswith("| expert | — |")  # no sorting run: no average
+    assert "1.000 [" in expert_row and "| — | — | — |" in expert_row
+    for png in ("success_by_occupancy.png", "success_vs_tokens.png", "visual_thoughts_by_constraint.png"):
+        with Image.open(tmp_path / "out" / png) as image:
+            assert image.format == "PNG" and image.width > 300
+        assert f"]({png})" in text
+    # Fig. 7 table: each constraint type is a third of the steps; only the capacity step has a visual thought.
+    constraint_row = next(line for line in table if line.startswith("| apivot (adaptive) | 42 |"))
+    assert constraint_row.count("33.3%") == 3 and "(100% VT)" in constraint_row and "(0% VT)" in constraint_row
+
+
+def test_labels_can_be_given_on_the_command_line_and_collisions_are_refused(tmp_path):
+    a = make_run(tmp_path / "a", "random", "containment/id", [False, True])
+    b = make_run(tmp_path / "b", "random", "containment/id", [False, False])
+    with pytest.raises(ReportError, match="DIR=LABEL"):
+        load_runs([str(a), str(b)])
+    table = results_table(load_runs([str(a), f"{b}=random (seed 1)"]))
+    assert "| random |" in table and "| random (seed 1) |" in table
+
+
+def test_a_folder_that_is_not_a_run_is_a_clear_error(tmp_path):
+    with pytest.raises(ReportError, match="not a run folder"):
+        write_report([str(tmp_path)], tmp_path / "out")
+
+
+def test_runs_without_traces_or_occupancy_still_report(tmp_path):
+    a = make_run(tmp_path / "a", "expert", "storing_leftovers/id", [True, True, False], kind="expert")
+    text = write_report([str(a)], tmp_path / "out").read_text()
+    assert "no occupancy plot" in text and "visual_thoughts_by_constraint" not in text
+    assert not (tmp_path / "out" / "visual_thoughts_by_constraint.png").exists()
