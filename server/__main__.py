@@ -1,0 +1,88 @@
+"""``python -m server --checkpoint DIR [--checkpoint NAME=DIR ...]`` serves; ``python -m server openapi`` writes the schema.
+
+Every option is a field of ``ServerConfig`` (same name, same default).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+import uvicorn
+import yaml
+
+from .app import create_app
+from .config import API_KEY_ENV, CheckpointSpec, ServerConfig
+
+DEFAULTS = ServerConfig()
+cli = typer.Typer(add_completion=False, no_args_is_help=False, help=__doc__)
+
+
+@cli.callback(invoke_without_command=True)
+def serve(
+    ctx: typer.Context,
+    checkpoint: List[str] = typer.Option(
+        [], "--checkpoint", help="A checkpoint folder, or NAME=DIR; repeatable. The first is the default planner."
+    ),
+    host: str = typer.Option(DEFAULTS.host, help="Address to bind (loopback by default)."),
+    port: int = typer.Option(DEFAULTS.port, help="Port to bind."),
+    api_key: Optional[str] = typer.Option(
+        None, envvar=API_KEY_ENV, help=f"Require 'Authorization: Bearer KEY' on every route but /health (or ${API_KEY_ENV})."
+    ),
+    max_body_bytes: int = typer.Option(DEFAULTS.max_body_bytes, help="Request body limit (413 beyond it)."),
+    max_image_bytes: int = typer.Option(DEFAULTS.max_image_bytes, help="Decoded image file limit (400 beyond it)."),
+    max_image_pixels: int = typer.Option(DEFAULTS.max_image_pixels, help="Image width x height limit (400 beyond it)."),
+    queue_size: int = typer.Option(DEFAULTS.queue_size, help="Calls admitted per planner, running or waiting (503 beyond)."),
+    request_timeout_s: float = typer.Option(DEFAULTS.request_timeout_s, help="Seconds from arrival to a 504."),
+    log_level: str = typer.Option(DEFAULTS.log_level, help="uvicorn / server log level."),
+) -> None:
+    if ctx.invoked_subcommand is not None:
+        return
+    if not checkpoint:
+        raise typer.BadParameter("give at least one --checkpoint DIR", param_hint="--checkpoint")
+    config = ServerConfig(
+        checkpoints=[CheckpointSpec.parse(c) for c in checkpoint],
+        host=host,
+        port=port,
+        api_key=api_key,
+        max_body_bytes=max_body_bytes,
+        max_image_bytes=max_image_bytes,
+        max_image_pixels=max_image_pixels,
+        queue_size=queue_size,
+        request_timeout_s=request_timeout_s,
+        log_level=log_level,
+    )
+    try:
+        app = create_app(config)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=5))
+    service = app.state.service
+
+    def stop(message: str) -> None:
+        typer.echo(f"error: {message}", err=True)
+        server.should_exit = True
+
+    service.on_load_failure = stop
+    server.run()
+    if service.load_error is not None or not server.started:
+        raise typer.Exit(1)
+
+
+@cli.command()
+def openapi(out: Path = typer.Option(Path("openapi.yaml"), help="Where to write the schema.")) -> None:
+    """Write the OpenAPI schema generated from the app (no checkpoint needed)."""
+    out.write_text(openapi_yaml())
+    typer.echo(f"wrote {out}")
+
+
+def openapi_yaml() -> str:
+    return yaml.safe_dump(create_app().openapi(), sort_keys=False, allow_unicode=True)
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,231 @@
+"""An OpenAI-compatible face on the same planners: ``POST /v1/chat/completions`` and ``GET /v1/models``.
+
+The official ``openai`` client works against it, so a remote-VLM planner can be tested against a real peer. A chat
+call carries the seed's planning prompt (either style, as ``planner.prompts.build_prompt`` fills it) and one image
+as a ``data:`` URL; the prompt is read back into the contract's fields by inverting the same templates, so the two
+directions cannot drift. The call then takes exactly the /plan path, and the planner's trace is the message content.
+"""
+
+from __future__ import annotations
+
+import re
+import string
+import time
+from typing import Literal, Optional, Union
+
+from fastapi import APIRouter, Request
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from apivot_client.models import PRIMITIVE_SIGNATURES, Mode, PlanRequest
+from planner.prompts import TEMPLATES
+
+from .errors import ApiError, error_responses, validation_error
+from .guard import request_state
+
+router = APIRouter(prefix="/v1", tags=["openai"])
+
+
+# -- wire models (the subset of OpenAI's chat schema a planner needs; other OpenAI fields are ignored) -----------
+
+
+class _Lenient(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+
+class ImageURL(_Lenient):
+    url: str
+
+
+class ContentPart(_Lenient):
+    type: str
+    text: Optional[str] = None
+    image_url: Optional[ImageURL] = None
+
+
+class ChatMessage(_Lenient):
+    role: str
+    content: Union[str, list[ContentPart], None] = None
+
+
+class ChatCompletionRequest(_Lenient):
+    model: str = Field(..., min_length=1, max_length=128)
+    messages: list[ChatMessage] = Field(..., min_length=1, max_length=64)
+    temperature: Optional[float] = Field(None, ge=0.0, le=2.0)
+    top_p: Optional[float] = Field(None, gt=0.0, le=1.0)
+    max_tokens: Optional[int] = Field(None, ge=1, le=8192)
+    max_completion_tokens: Optional[int] = Field(None, ge=1, le=8192)
+    seed: Optional[int] = Field(None, ge=0, le=2**63 - 1)
+    n: int = 1
+    stream: bool = False
+    # APIVOT extensions, sent with the openai client's extra_body=
+    mode: Optional[Mode] = None
+    max_reasoning_tokens: Optional[int] = Field(None, ge=1, le=8192)
+
+
+class AssistantMessage(BaseModel):
+    role: Literal["assistant"] = "assistant"
+    content: str
+
+
+class Choice(BaseModel):
+    index: int = 0
+    message: AssistantMessage
+    finish_reason: Literal["stop", "length"]
+
+
+class CompletionTokensDetails(BaseModel):
+    reasoning_tokens: int
+
+
+class ChatUsage(BaseModel):
+    prompt_tokens: int
+    completion_tokens: int
+    total_tokens: int
+    completion_tokens_details: CompletionTokensDetails
+
+
+class ChatCompletion(BaseModel):
+    id: str
+    object: Literal["chat.completion"] = "chat.completion"
+    created: int
+    model: str
+    system_fingerprint: str  # the checkpoint's content hash
+    choices: list[Choice]
+    usage: ChatUsage
+
+
+class ModelCard(BaseModel):
+    id: str
+    object: Literal["model"] = "model"
+    created: int = 0
+    owned_by: str = "apivot"
+
+
+class ModelList(BaseModel):
+    object: Literal["list"] = "list"
+    data: list[ModelCard]
+
+
+# -- reading the seed's prompt back into the contract's fields ------------------------------------------------------
+
+
+def _template_pattern(template: str) -> re.Pattern:
+    parts, seen = [], set()
+    for literal, name, _spec, _conversion in string.Formatter().parse(template.strip()):
+        parts.append(re.escape(literal))
+        if name:
+            parts.append(f"(?P={name})" if name in seen else f"(?P<{name}>.*?)")
+            seen.add(name)
+    return re.compile("".join(parts), re.DOTALL)
+
+
+_PROMPT_PATTERNS = {style: _template_pattern(template) for style, template in TEMPLATES.items()}
+_OBJECT_LINE = re.compile(r"^\s*(?P<name>[^:\s]+)\s*:\s*\[\s*(?P<x>[^,\]]+?)\s*,\s*(?P<y>[^,\]]+?)\s*\]\s*$")
+_CONSTRAINTS_TITLE = "Task Constraints:"
+
+
+def _unrecognized(message: str) -> ApiError:
+    return ApiError(422, "unrecognized_prompt", message, field="messages")
+
+
+def read_prompt(text: str) -> dict:
+    """The contract fields (goal, objects, constraints, n_arms, actions) of a prompt filled from either template."""
+    match = next((m for p in _PROMPT_PATTERNS.values() if (m := p.fullmatch(text.strip()))), None)
+    if match is None:
+        raise _unrecognized("the user message is not one of the seed's planning prompts (planner.prompts)")
+    ops = sorted(
+        (match["set_of_actions"].find(sig), op) for op, sig in PRIMITIVE_SIGNATURES.items()
+        if sig in match["set_of_actions"]
+    )
+    objects = []
+    for line in match["object_id_to_points"].splitlines():
+        parsed = _OBJECT_LINE.match(line)
+        if parsed is None:
+            raise _unrecognized(f"object line is not 'name: [x, y]': {line!r}")
+        objects.append({"name": parsed["name"], "point": [parsed["x"], parsed["y"]]})
+    constraints_text = match["task_constraints"].strip()
+    if not constraints_text.startswith(_CONSTRAINTS_TITLE):
+        raise _unrecognized(f"the constraints section must start with {_CONSTRAINTS_TITLE!r}")
+    body = constraints_text[len(_CONSTRAINTS_TITLE) :].strip()
+    constraints = [] if body == "none" else [line.strip().removeprefix("- ").strip() for line in body.splitlines()]
+    return {
+        "goal": match["goal"],
+        "objects": objects,
+        "constraints": [c for c in constraints if c],
+        "n_arms": match["n_arms"],
+        "actions": [op for _, op in ops] or None,
+    }
+
+
+def _prompt_and_image(messages: list[ChatMessage]) -> tuple[str, str]:
+    user = [m for m in messages if m.role == "user"]
+    if not user:
+        raise ApiError(422, "invalid_request", "no user message", field="messages")
+    content = user[-1].content
+    parts = [ContentPart(type="text", text=content)] if isinstance(content, str) else (content or [])
+    text = "\n".join(p.text or "" for p in parts if p.type == "text")
+    images = [p.image_url.url for m in user for p in (m.content if isinstance(m.content, list) else []) if p.image_url]
+    if len(images) != 1:
+        raise ApiError(422, "invalid_request", f"expected exactly one image_url part, got {len(images)}", "messages")
+    if not images[0].startswith("data:"):
+        raise ApiError(400, "unsupported_feature", "image_url must be a data: URL; this server downloads nothing",
+                       field="messages")
+    return text, images[0]
+
+
+# -- routes ---------------------------------------------------------------------------------------------------------
+
+
+@router.get("/models", response_model=ModelList, responses=error_responses(401, 503))
+async def list_models(request: Request) -> ModelList:
+    """The hosted planners, as OpenAI model cards."""
+    service = request.app.state.service
+    service.require_ready()
+    return ModelList(data=[ModelCard(id=name) for name in service.workers])
+
+
+@router.post(
+    "/chat/completions",
+    response_model=ChatCompletion,
+    responses=error_responses(400, 401, 404, 413, 415, 422, 503, 504),
+)
+async def chat_completions(body: ChatCompletionRequest, request: Request) -> ChatCompletion:
+    """One planner call in OpenAI's chat shape: `model` names the planner, the message holds the seed's prompt."""
+    if body.stream:
+        raise ApiError(400, "unsupported_feature", "streaming is not supported; send stream=false", field="stream")
+    if body.n != 1:
+        raise ApiError(400, "unsupported_feature", "only n=1 is supported", field="n")
+    service = request.app.state.service
+    state = request_state(request.scope)
+    state["planner"] = body.model
+    text, image = _prompt_and_image(body.messages)
+    fields = read_prompt(text)
+    options = {
+        "temperature": body.temperature,
+        "top_p": body.top_p,
+        "max_new_tokens": body.max_completion_tokens or body.max_tokens,
+        "seed": body.seed,
+        "mode": body.mode,
+        "max_reasoning_tokens": body.max_reasoning_tokens,
+    }
+    try:
+        plan_request = PlanRequest.model_validate(
+            {"planner": body.model, "image": image, **fields, **{k: v for k, v in options.items() if v is not None}}
+        )
+    except ValidationError as exc:
+        error = validation_error(exc.errors())
+        raise ApiError(422, error.code, f"from the prompt: {error.message}", field=error.field) from None
+    plan = await service.plan(plan_request, state["request_id"])
+    return ChatCompletion(
+        id=f"chatcmpl-{plan.id}",
+        created=int(time.time()),
+        model=plan.planner,
+        system_fingerprint=plan.checkpoint.hash,
+        choices=[Choice(message=AssistantMessage(content=plan.trace), finish_reason=plan.finish_reason)],
+        usage=ChatUsage(
+            prompt_tokens=plan.usage.prompt_tokens,
+            completion_tokens=plan.usage.completion_tokens,
+            total_tokens=plan.usage.prompt_tokens + plan.usage.completion_tokens,
+            completion_tokens_details=CompletionTokensDetails(reasoning_tokens=plan.usage.reasoning_tokens),
+        ),
+    )

@@ -1,0 +1,203 @@
+"""A corpus of bad requests against the real server: every one gets its status and the contract's error body.
+
+No input may produce a 500. The server here has small limits so that each limit can be hit inside the body limit.
+"""
+
+import base64
+import io
+import socket
+import struct
+import zlib
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+from apivot_client.models import ErrorBody
+
+from test_server_common import RANDOM_CHECKPOINT, plan_body, png_bytes, serve
+
+MAX_BODY = 200_000
+MAX_IMAGE_BYTES = 20_000
+MAX_PIXELS = 100_000
+
+
+@pytest.fixture(scope="module")
+def url():
+    with serve(
+        RANDOM_CHECKPOINT, max_body_bytes=MAX_BODY, max_image_bytes=MAX_IMAGE_BYTES, max_image_pixels=MAX_PIXELS
+    ) as server:
+        yield server.url
+
+
+def b64(raw: bytes) -> str:
+    return base64.b64encode(raw).decode()
+
+
+def encoded(image: Image.Image, fmt: str, **kwargs) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, format=fmt, **kwargs)
+    return buffer.getvalue()
+
+
+def png_header_only(width: int, height: int) -> bytes:
+    """A PNG whose header claims width x height, with almost no pixel data (what a decompression bomb looks like)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 16)) + chunk(b"IEND", b"")
+
+
+NOISE = np.random.default_rng(0).integers(0, 256, (100, 100, 3), dtype=np.uint8)
+JSON = {"Content-Type": "application/json"}
+OBJ = {"name": "bowl_1", "point": [1, 2]}
+
+# (id, request kwargs for httpx, status, code, field)
+CASES = [
+    # the body is not JSON, or not a JSON object
+    ("bad-json", dict(content=b"{", headers=JSON), 400, "invalid_json", None),
+    ("truncated-json", dict(content=b'{"goal": "x", "image": ', headers=JSON), 400, "invalid_json", None),
+    ("invalid-utf8", dict(content=b'{"goal": "\xff\xfe"}', headers=JSON), 400, "invalid_json", None),
+    ("5000-digit-number", dict(content=b'{"seed": ' + b"9" * 5000 + b"}", headers=JSON), 400, "invalid_json", None),
+    ("deeply-nested", dict(content=b"[" * 60_000 + b"]" * 60_000, headers=JSON), 400, "invalid_json", None),
+    ("json-array", dict(content=b"[]", headers=JSON), 422, "invalid_request", None),
+    ("json-null", dict(content=b"null", headers=JSON), 422, "invalid_request", None),
+    ("json-string", dict(content=b'"plan"', headers=JSON), 422, "invalid_request", None),
+    ("empty-body", dict(content=b"", headers=JSON), 422, "missing_field", None),
+    ("no-content-type", dict(content=b'{"goal": "x"}'), 415, "unsupported_media_type", None),
+    ("text-plain", dict(content=b'{"goal": "x"}', headers={"Content-Type": "text/plain"}), 415,
+     "unsupported_media_type", None),
+    ("form", dict(data={"goal": "x"}), 415, "unsupported_media_type", None),
+    # schema violations name the field
+    ("missing-goal", dict(json={k: v for k, v in plan_body().items() if k != "goal"}), 422, "missing_field", "goal"),
+    ("unknown-field", dict(json=plan_body(temprature=0.5)), 422, "unknown_field", "temprature"),
+    ("unknown-nested-field", dict(json=plan_body(objects=[dict(OBJ, colour="red")])), 422, "unknown_field",
+     "objects.0.colour"),
+    ("goal-wrong-type", dict(json=plan_body(goal=12)), 422, "invalid_request", "goal"),
+    ("goal-empty", dict(json=plan_body(goal="")), 422, "invalid_request", "goal"),
+    ("goal-huge", dict(json=plan_body(goal="x" * 5000)), 422, "invalid_request", "goal"),
+    ("image-wrong-type", dict(json=plan_body(image=[1, 2])), 422, "invalid_request", "image"),
+    ("objects-not-a-list", dict(json=plan_body(objects="bowl_1")), 422, "invalid_request", "objects"),
+    ("objects-empty", dict(json=plan_body(objects=[])), 422, "invalid_request", "objects"),
+    ("objects-too-many", dict(json=plan_body(objects=[{"name": f"o_{i}", "point": [1, 1]} for i in range(300)])),
+     422, "invalid_request", "objects"),
+    ("object-name-with-space", dict(json=plan_body(objects=[{"name": "bowl 1", "point": [1, 2]}])), 422,
+     "invalid_request", "objects.0.name"),
+    ("object-names-repeat", dict(json=plan_body(objects=[OBJ, dict(OBJ, name="BOWL_1")])), 422, "invalid_request",
+     "objects"),
+    ("point-out-of-range", dict(json=plan_body(objects=[{"name": "bowl_1", "point": [2000, 1]}])), 422,
+     "invalid_request", "objects.0.point.0"),
+    ("point-three-values", dict(json=plan_body(objects=[{"name": "bowl_1", "point": [1, 2, 3]}])), 422,
+     "invalid_request", "objects.0.point"),
+    ("point-nan", dict(content=b'{"goal":"g","image":"x","objects":[{"name":"a_1","point":[NaN,1]}]}', headers=JSON),
+     422, "invalid_request", "objects.0.point.0"),
+    ("n-arms-zero", dict(json=plan_body(n_arms=0)), 422, "invalid_request", "n_arms"),
+    ("n-arms-huge", dict(json=plan_body(n_arms=10**12)), 422, "invalid_request", "n_arms"),
+    ("temperature-negative", dict(json=plan_body(temperature=-1)), 422, "invalid_request", "temperature"),
+    ("temperature-infinite", dict(content=b'{"goal":"g","image":"x","objects":[{"name":"a_1","point":[1,1]}],'
+                                  b'"temperature":1e400}', headers=JSON), 422, "invalid_request", "temperature"),
+    ("top-p-zero", dict(json=plan_body(top_p=0)), 422, "invalid_request", "top_p"),
+    ("max-new-tokens-huge", dict(json=plan_body(max_new_tokens=10**9)), 422, "invalid_request", "max_new_tokens"),
+    ("seed-negative", dict(json=plan_body(seed=-1)), 422, "invalid_request", "seed"),
+    ("seed-over-64-bits", dict(json=plan_body(seed=2**64)), 422, "invalid_request", "seed"),
+    ("seed-a-string", dict(json=plan_body(seed="seven")), 422, "invalid_request", "seed"),
+    ("mode-unknown", dict(json=plan_body(mode="sometimes")), 422, "invalid_request", "mode"),
+    ("actions-unknown-op", dict(json=plan_body(actions=["fly"])), 422, "invalid_request", "actions.0"),
+    ("actions-repeat", dict(json=plan_body(actions=["pick", "pick"])), 422, "invalid_request", "actions"),
+    ("request-id-with-space", dict(json=plan_body(request_id="a b")), 422, "invalid_request", "request_id"),
+    ("step-negative", dict(json=plan_body(step=-1)), 422, "invalid_request", "step"),
+    ("return-latents-a-list", dict(json=plan_body(return_latents=[1])), 422, "invalid_request", "return_latents"),
+    # images
+    ("image-not-base64", dict(json=plan_body(image="not base64!!")), 400, "invalid_image", "image"),
+    ("image-bad-padding", dict(json=plan_body(image="abc")), 400, "invalid_image", "image"),
+    ("image-not-an-image", dict(json=plan_body(image=b64(b"hello, I am text" * 10))), 400,
+     "unsupported_image_format", "image"),
+    ("image-gif", dict(json=plan_body(image=b64(encoded(Image.new("RGB", (8, 8)), "GIF")))), 400,
+     "unsupported_image_format", "image"),
+    ("image-truncated-png", dict(json=plan_body(image=b64(encoded(Image.fromarray(NOISE[:60, :60]), "PNG")[:3000]))),
+     400, "invalid_image", "image"),
+    ("image-truncated-jpeg", dict(json=plan_body(image=b64(encoded(Image.fromarray(NOISE), "JPEG")[:800]))),
+     400, "invalid_image", "image"),
+    ("image-png-header-only", dict(json=plan_body(image=b64(png_bytes()[:40]))), 400, "invalid_image", "image"),
+    ("image-huge-dimensions", dict(json=plan_body(image=b64(png_header_only(100_000, 100_000)))), 400,
+     "image_too_large", "image"),
+    ("image-over-pixel-limit", dict(json=plan_body(image=b64(png_bytes((400, 400)))), ), 400, "image_too_large",
+     "image"),
+    ("image-over-byte-limit", dict(json=plan_body(image=b64(encoded(Image.fromarray(NOISE), "PNG")))), 400,
+     "image_too_large", "image"),
+    ("image-zero-width", dict(json=plan_body(image=b64(png_header_only(0, 10)))), 400, "invalid_image", "image"),
+    # routing
+    ("unknown-planner", dict(json=plan_body(planner="gpt-9")), 404, "unknown_planner", "planner"),
+    ("body-over-limit", dict(json=plan_body(goal="x", constraints=["y" * 400] * 600)), 413, "body_too_large", None),
+    ("chunked-body-over-limit", dict(content=(b"x" * 50_000 for _ in range(6)), headers=JSON), 413, "body_too_large",
+     None),
+]
+
+WRONG_ROUTES = [
+    ("GET", "/plan", 405, "method_not_allowed"),
+    ("PUT", "/plan", 405, "method_not_allowed"),
+    ("DELETE", "/health", 405, "method_not_allowed"),
+    ("POST", "/ready", 405, "method_not_allowed"),
+    ("GET", "/plans", 404, "not_found"),
+    ("POST", "/v2/plan", 404, "not_found"),
+    ("GET", "/%00", 404, "not_found"),
+]
+
+
+def check_error(response: httpx.Response, status: int, code: str, field=None) -> None:
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"] == "application/json"
+    error = ErrorBody.model_validate(response.json()).error
+    assert error.code == code, error
+    assert error.field == field, error
+    assert error.message
+
+
+@pytest.mark.parametrize("kwargs,status,code,field", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_bad_plan_request(url, kwargs, status, code, field):
+    check_error(httpx.post(url + "/plan", **kwargs), status, code, field)
+
+
+@pytest.mark.parametrize("method,path,status,code", WRONG_ROUTES, ids=[f"{m} {p}" for m, p, *_ in WRONG_ROUTES])
+def test_wrong_method_or_path(url, method, path, status, code):
+    check_error(httpx.request(method, url + path), status, code)
+
+
+@pytest.mark.parametrize(
+    "image",
+    [
+        Image.fromarray(NOISE[:40, :40]).convert("RGBA"),
+        Image.fromarray(NOISE[:40, :40]).convert("L"),
+        Image.fromarray(NOISE[:40, :40]).convert("P"),
+        Image.fromarray((NOISE[:40, :40, 0].astype(np.uint16) * 257)),
+        Image.new("RGB", (1, 1)),
+    ],
+    ids=["rgba", "grey", "palette", "16-bit", "1x1"],
+)
+def test_unusual_but_valid_png_is_accepted(url, image):
+    assert httpx.post(url + "/plan", json=plan_body(image=b64(encoded(image, "PNG")))).status_code == 200
+
+
+def test_jpeg_is_accepted(url):
+    assert httpx.post(url + "/plan", json=plan_body(image=b64(encoded(Image.fromarray(NOISE[:50]), "JPEG")))).status_code == 200
+
+
+def test_declared_length_over_the_limit_is_refused_before_reading(url):
+    host, port = url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as conn:
+        conn.sendall(
+            f"POST /plan HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {MAX_BODY + 1}\r\n\r\n{{}}".encode()
+        )
+        head, _, body = conn.recv(65536).partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 413 ")
+    assert ErrorBody.model_validate_json(body).error.code == "body_too_large"
+
+
+def test_no_request_in_the_corpus_produced_a_500(url):
+    metrics = httpx.get(url + "/metrics").text
+    assert 'status="500"' not in metrics
+    assert 'status="400"' in metrics and 'status="422"' in metrics
