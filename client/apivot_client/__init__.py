@@ -1,5 +1,22 @@
 """Typed client for the APIVOT /plan contract."""
 
+from .client import AsyncPlannerClient, PlannerClient, build_request, encode_image
+from .errors import (
+    APIStatusError,
+    AuthenticationError,
+    BadRequestError,
+    ClientError,
+    GatewayTimeoutError,
+    NotFoundError,
+    PayloadTooLargeError,
+    PlannerConnectionError,
+    PlannerError,
+    ServerError,
+    ServiceUnavailableError,
+    UnprocessableRequestError,
+    UnsupportedMediaTypeError,
+)
+
 from .models import (
     PRIMITIVE_OPS,
     SCHEMA_VERSION,
@@ -20,6 +37,23 @@ from .models import (
 )
 
 __all__ = [
+    "AsyncPlannerClient",
+    "PlannerClient",
+    "build_request",
+    "encode_image",
+    "APIStatusError",
+    "AuthenticationError",
+    "BadRequestError",
+    "ClientError",
+    "GatewayTimeoutError",
+    "NotFoundError",
+    "PayloadTooLargeError",
+    "PlannerConnectionError",
+    "PlannerError",
+    "ServerError",
+    "ServiceUnavailableError",
+    "UnprocessableRequestError",
+    "UnsupportedMediaTypeError",
     "PRIMITIVE_OPS",
     "SCHEMA_VERSION",
     "Action",

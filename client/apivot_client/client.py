@@ -1,0 +1,277 @@
+"""``PlannerClient`` / ``AsyncPlannerClient``: typed calls to a planner server over httpx.
+
+    client = PlannerClient("http://127.0.0.1:8000")
+    plan = client.plan(rgb, "Place bowl_1 inside minifridge_1.", {"bowl_1": (412, 630), "minifridge_1": (700, 420)})
+    for action in plan.actions: ...
+
+Requests are validated here with the same models the server uses, so a typo fails before anything is sent. A 503
+(queue full, still loading) is retried with exponential backoff that honours Retry-After, a bounded number of
+times; any other error status raises the typed error of ``apivot_client.errors``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import io
+import os
+import time
+from typing import Any, Mapping, Optional, Sequence, Union
+
+import httpx
+from pydantic import ValidationError
+
+from .errors import PlannerConnectionError, ServiceUnavailableError, error_class
+from .models import ErrorBody, PlannersResponse, PlanRequest, PlanResponse, SceneObject
+
+API_KEY_ENV = "APIVOT_API_KEY"
+DEFAULT_TIMEOUT_S = 150.0  # above the server's default request timeout (120 s), so its 504 arrives first
+
+ObjectsArg = Union[Mapping[str, Sequence[float]], Sequence[Union[SceneObject, Mapping[str, Any]]]]
+
+
+def encode_image(image: Any) -> str:
+    """Base64 of an image given as encoded PNG/JPEG bytes, a PIL image, or an HxW / HxWx3 / HxWx4 uint8 array."""
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        return base64.b64encode(bytes(image)).decode("ascii")
+    module = type(image).__module__
+    if module.startswith("numpy") or module.startswith("PIL."):
+        try:
+            from PIL import Image
+        except ImportError:  # pragma: no cover - depends on the installation
+            raise ImportError("encoding arrays and PIL images needs Pillow: pip install 'apivot-client[images]'")
+        if module.startswith("numpy"):
+            if str(image.dtype) != "uint8":
+                raise TypeError(f"image array must be uint8 (HxW, HxWx3 or HxWx4), got {image.dtype}")
+            image = Image.fromarray(image)
+        buffer = io.BytesIO()
+        image.save(buffer, format="PNG", compress_level=1)  # lossless (sim-reproducible) and quick to write
+        return base64.b64encode(buffer.getvalue()).decode("ascii")
+    raise TypeError(f"image must be PNG/JPEG bytes, a PIL image or a numpy array, not {type(image).__name__}")
+
+
+def build_request(image: Any, goal: str, objects: ObjectsArg, **options: Any) -> PlanRequest:
+    """A validated PlanRequest; ``objects`` may be ``{name: (x, y)}`` or a list of SceneObject / dicts."""
+    if isinstance(objects, Mapping):
+        objects = [{"name": name, "point": tuple(point)} for name, point in objects.items()]
+    return PlanRequest(goal=goal, image=encode_image(image), objects=list(objects), **options)
+
+
+def _retry_after(response: httpx.Response) -> Optional[float]:
+    try:
+        return max(0.0, float(response.headers["retry-after"]))
+    except (KeyError, ValueError):
+        return None
+
+
+def _raise_for_status(response: httpx.Response) -> None:
+    if response.is_success:
+        return
+    try:
+        detail = ErrorBody.model_validate_json(response.content).error
+        code, message, field = detail.code, detail.message, detail.field
+    except ValidationError:  # not our server's body (a proxy, say): keep what there is
+        code, message, field = "http_error", response.text[:500] or response.reason_phrase, None
+    raise error_class(response.status_code)(
+        response.status_code,
+        code,
+        message,
+        field,
+        request_id=response.headers.get("x-request-id"),
+        retry_after=_retry_after(response),
+    )
+
+
+class _ClientSettings:
+    def __init__(
+        self,
+        base_url: str,
+        api_key: Optional[str],
+        timeout: float,
+        max_retries: int,
+        backoff_s: float,
+        max_backoff_s: float,
+    ):
+        if max_retries < 0:
+            raise ValueError("max_retries must be >= 0")
+        self.base_url = base_url.rstrip("/")
+        api_key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
+        self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.timeout = timeout
+        self.max_retries = max_retries
+        self.backoff_s = backoff_s
+        self.max_backoff_s = max_backoff_s
+
+    def retry_delay(self, attempt: int, error: ServiceUnavailableError) -> Optional[float]:
+        """Seconds to wait before retry ``attempt`` (0-based), or None when retries are spent."""
+        if attempt >= self.max_retries:
+            return None
+        backoff = self.backoff_s * (2**attempt)
+        return min(self.max_backoff_s, max(backoff, error.retry_after or 0.0))
+
+
+class PlannerClient:
+    """Blocking client. Use as a context manager, or call ``close()``."""
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: Optional[str] = None,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        *,
+        max_retries: int = 3,
+        backoff_s: float = 0.5,
+        max_backoff_s: float = 10.0,
+    ):
+        self._settings = _ClientSettings(base_url, api_key, timeout, max_retries, backoff_s, max_backoff_s)
+        self._http = httpx.Client(
+            base_url=self._settings.base_url, headers=self._settings.headers, timeout=timeout
+        )
+
+    def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        attempt = 0
+        while True:
+            try:
+                response = self._http.request(method, path, **kwargs)
+                _raise_for_status(response)
+                return response
+            except httpx.TransportError as exc:
+                raise PlannerConnectionError(f"{method} {self._settings.base_url}{path}: {exc!r}") from exc
+            except ServiceUnavailableError as error:
+                delay = self._settings.retry_delay(attempt, error)
+                if delay is None:
+                    raise
+                time.sleep(delay)
+                attempt += 1
+
+    def plan(self, image: Any, goal: str, objects: ObjectsArg, **options: Any) -> PlanResponse:
+        """Plan for one observation; ``options`` are any other PlanRequest fields (planner, seed, mode, ...)."""
+        return self.send(build_request(image, goal, objects, **options))
+
+    def send(self, request: PlanRequest) -> PlanResponse:
+        response = self._send("POST", "/plan", content=request.model_dump_json(exclude_unset=True),
+                              headers={"Content-Type": "application/json"})
+        return PlanResponse.model_validate_json(response.content)
+
+    def planners(self) -> PlannersResponse:
+        return PlannersResponse.model_validate_json(self._send("GET", "/planners").content)
+
+    def health(self) -> dict:
+        return self._send("GET", "/health").json()
+
+    def version(self) -> dict:
+        return self._send("GET", "/version").json()
+
+    def ready(self) -> bool:
+        """True once every planner is loaded and warmed (a single check, no retries)."""
+        try:
+            _raise_for_status(self._http.get("/ready"))
+            return True
+        except ServiceUnavailableError:
+            return False
+        except httpx.TransportError as exc:
+            raise PlannerConnectionError(f"GET {self._settings.base_url}/ready: {exc!r}") from exc
+
+    def wait_ready(self, timeout: float = 120.0, poll_s: float = 0.1) -> None:
+        """Block until /ready answers 200; connection failures (a server still starting) count as not yet."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                if self.ready():
+                    return
+            except PlannerConnectionError:
+                pass
+            if time.monotonic() > deadline:
+                raise PlannerConnectionError(f"{self._settings.base_url} not ready after {timeout:g} s")
+            time.sleep(poll_s)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "PlannerClient":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+class AsyncPlannerClient:
+    """The asyncio twin of PlannerClient: the same methods, awaited."""
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: Optional[str] = None,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        *,
+        max_retries: int = 3,
+        backoff_s: float = 0.5,
+        max_backoff_s: float = 10.0,
+    ):
+        self._settings = _ClientSettings(base_url, api_key, timeout, max_retries, backoff_s, max_backoff_s)
+        self._http = httpx.AsyncClient(
+            base_url=self._settings.base_url, headers=self._settings.headers, timeout=timeout
+        )
+
+    async def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        attempt = 0
+        while True:
+            try:
+                response = await self._http.request(method, path, **kwargs)
+                _raise_for_status(response)
+                return response
+            except httpx.TransportError as exc:
+                raise PlannerConnectionError(f"{method} {self._settings.base_url}{path}: {exc!r}") from exc
+            except ServiceUnavailableError as error:
+                delay = self._settings.retry_delay(attempt, error)
+                if delay is None:
+                    raise
+                await asyncio.sleep(delay)
+                attempt += 1
+
+    async def plan(self, image: Any, goal: str, objects: ObjectsArg, **options: Any) -> PlanResponse:
+        return await self.send(build_request(image, goal, objects, **options))
+
+    async def send(self, request: PlanRequest) -> PlanResponse:
+        response = await self._send("POST", "/plan", content=request.model_dump_json(exclude_unset=True),
+                                    headers={"Content-Type": "application/json"})
+        return PlanResponse.model_validate_json(response.content)
+
+    async def planners(self) -> PlannersResponse:
+        return PlannersResponse.model_validate_json((await self._send("GET", "/planners")).content)
+
+    async def health(self) -> dict:
+        return (await self._send("GET", "/health")).json()
+
+    async def version(self) -> dict:
+        return (await self._send("GET", "/version")).json()
+
+    async def ready(self) -> bool:
+        try:
+            _raise_for_status(await self._http.get("/ready"))
+            return True
+        except ServiceUnavailableError:
+            return False
+        except httpx.TransportError as exc:
+            raise PlannerConnectionError(f"GET {self._settings.base_url}/ready: {exc!r}") from exc
+
+    async def wait_ready(self, timeout: float = 120.0, poll_s: float = 0.1) -> None:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                if await self.ready():
+                    return
+            except PlannerConnectionError:
+                pass
+            if time.monotonic() > deadline:
+                raise PlannerConnectionError(f"{self._settings.base_url} not ready after {timeout:g} s")
+            await asyncio.sleep(poll_s)
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> "AsyncPlannerClient":
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self.aclose()
