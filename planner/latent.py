@@ -1,0 +1,110 @@
+"""The latent visual state H and the projection head f_phi (seed §3.2, "Visual alignment").
+
+A visual thought's latent visual state H (K x d) is the last-layer hidden states at its K ``<|vt_pad|>`` positions.
+Training projects it into the frozen vision encoder's feature space, Z = f_phi(H) (K x d_E), and aligns Z with the
+pooled features of the ground-truth future image. f_phi is not used to decode, but it belongs to the checkpoint, so
+it is saved next to the adapter as one safetensors file whose metadata records its shape.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from apivot_client.models import Latent
+
+_METADATA_KEY = "apivot.projection_head"
+
+
+class ProjectionHeadError(ValueError):
+    """A projection-head file that cannot be loaded, with the reason."""
+
+
+@dataclass(frozen=True)
+class ProjectionHeadConfig:
+    in_features: int  # d: the language model's hidden size
+    out_features: int  # d_E: the vision encoder's feature size (its merger output, = d for Qwen3-VL)
+    hidden_features: Optional[int] = None  # None: one linear map; else Linear -> GELU -> Linear
+
+
+class ProjectionHead(nn.Module):
+    """f_phi: R^d -> R^{d_E}, applied to each of the K latent tokens independently."""
+
+    def __init__(self, config: ProjectionHeadConfig):
+        super().__init__()
+        self.config = config
+        if config.hidden_features is None:
+            self.net = nn.Sequential(nn.Linear(config.in_features, config.out_features))
+        else:
+            self.net = nn.Sequential(
+                nn.Linear(config.in_features, config.hidden_features),
+                nn.GELU(),
+                nn.Linear(config.hidden_features, config.out_features),
+            )
+
+    def forward(self, latent_state: torch.Tensor) -> torch.Tensor:
+        """[..., K, d] -> [..., K, d_E]."""
+        return self.net(latent_state)
+
+
+def save_projection_head(head: ProjectionHead, path: str | Path) -> Path:
+    """Write f_phi as safetensors (float32), its config in the metadata; written to a temp name, then renamed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {name: t.detach().to("cpu", torch.float32).contiguous() for name, t in head.state_dict().items()}
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    save_file(tensors, str(tmp), metadata={_METADATA_KEY: json.dumps(asdict(head.config))})
+    tmp.replace(path)
+    return path
+
+
+def load_projection_head(path: str | Path, device: str | torch.device = "cpu") -> ProjectionHead:
+    """Read f_phi back; a missing, corrupt or mismatched file raises ProjectionHeadError naming the problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise ProjectionHeadError(f"{path}: projection head file not found")
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            metadata = fh.metadata() or {}
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError) as exc:
+        raise ProjectionHeadError(f"{path}: not a readable safetensors file ({exc})") from exc
+    if _METADATA_KEY not in metadata:
+        raise ProjectionHeadError(f"{path}: no {_METADATA_KEY!r} metadata (not written by save_projection_head)")
+    try:
+        config = ProjectionHeadConfig(**json.loads(metadata[_METADATA_KEY]))
+    except (TypeError, ValueError) as exc:
+        raise ProjectionHeadError(f"{path}: bad projection head metadata ({exc})") from exc
+    head = ProjectionHead(config)
+    try:
+        head.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise ProjectionHeadError(f"{path}: weights do not match {config} ({exc})") from exc
+    return head.to(device).eval()
+
+
+def encode_latent(latent_state: torch.Tensor, step: Optional[int] = None) -> Latent:
+    """H (K x d) as the wire's little-endian float32 base64."""
+    if latent_state.ndim != 2:
+        raise ValueError(f"latent state must be K x d, got shape {tuple(latent_state.shape)}")
+    array = latent_state.detach().to("cpu", torch.float32).numpy().astype("<f4", copy=False)
+    return Latent(step=step, shape=tuple(array.shape), data=base64.b64encode(array.tobytes()).decode("ascii"))
+
+
+def decode_latent(latent: Latent) -> np.ndarray:
+    """The wire form back to a K x d float32 array."""
+    raw = base64.b64decode(latent.data)
+    k, d = latent.shape
+    if len(raw) != k * d * 4:
+        raise ValueError(f"latent data has {len(raw)} bytes, expected {k * d * 4} for shape {latent.shape}")
+    return np.frombuffer(raw, dtype="<f4").reshape(k, d).copy()

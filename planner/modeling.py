@@ -1,0 +1,284 @@
+"""Load a Qwen3-VL planner: base model, processor, visual-thought tokens and the PEFT adapter.
+
+The same functions load the tiny checkpoints built by ``planner.tiny`` and ``Qwen/Qwen3-VL-8B-Instruct``: nothing
+here knows a token id or a size; ids come from the tokenizer, sizes from the model config.
+
+Visual thoughts use three NEW tokens ``<|vt_start|>``, ``<|vt_pad|>``, ``<|vt_end|>``, never Qwen's own image
+tokens: the processor expands every ``<|image_pad|>`` into an image, and M-RoPE and DeepStack treat those positions
+as image patches. The new tokens are plain text to the model (``mm_token_type_ids`` 0, 1-D positions). On the 8B
+they fall into the embedding rows the tokenizer leaves unused (151669..151935), so the matrix is never resized.
+
+Shapes: d = text hidden size, V = embedding rows (>= len(tokenizer)).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+from tokenizers import AddedToken
+from transformers import AutoTokenizer, GenerationConfig, Qwen3VLForConditionalGeneration, Qwen3VLProcessor
+from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+from .latent import ProjectionHead, load_projection_head
+from .manifest import Manifest, ManifestError, VisualThoughtTokens, resolve_ref
+
+log = logging.getLogger(__name__)
+
+THINK_OPEN, THINK_CLOSE = "<think>", "</think>"
+
+
+class ModelLoadError(RuntimeError):
+    """A base model, processor or adapter that cannot be loaded, with the reason and what to do about it."""
+
+
+class ImageTextProcessor(Qwen3VLProcessor):
+    """``Qwen3VLProcessor`` for image + text only.
+
+    transformers 5.27 cannot build a Qwen3VLProcessor without a video processor (its class check needs torchvision,
+    and ``None`` is rejected), and the planner never sees video. Dropping ``video_processor`` from the signature
+    makes it an optional part; chat template, image-token expansion and ``mm_token_type_ids`` are Qwen3VLProcessor's.
+    """
+
+    def __init__(self, image_processor=None, tokenizer=None, chat_template=None, **kwargs):
+        super().__init__(image_processor, tokenizer, None, chat_template=chat_template, **kwargs)
+
+
+@dataclass(frozen=True)
+class VisualThoughtTokenIds:
+    start: int
+    pad: int
+    end: int
+
+    def span(self, k: int) -> list[int]:
+        """One visual thought as ids: start, K pads, end (K + 2 tokens)."""
+        return [self.start] + [self.pad] * k + [self.end]
+
+    def as_tuple(self) -> tuple[int, int, int]:
+        return (self.start, self.pad, self.end)
+
+
+def select_device(device: Optional[str | torch.device] = None, dtype: Optional[torch.dtype] = None):
+    """cuda + bfloat16 when a GPU is present, else cpu + float32; either can be forced."""
+    device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if dtype is None:
+        dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    return device, dtype
+
+
+def _not_found(ref: str, what: str, exc: Exception) -> ModelLoadError:
+    local = Path(ref).exists()
+    hint = (
+        "the folder exists but is incomplete"
+        if local
+        else "it is not a local folder; a hub id is only read from the local Hugging Face cache "
+        "(download it first, e.g. `hf download " + ref + "`, or pass allow_download=True)"
+    )
+    return ModelLoadError(f"cannot load the {what} from {ref!r}: {hint} ({type(exc).__name__}: {exc})")
+
+
+def load_processor(ref: str, *, allow_download: bool = False) -> ImageTextProcessor:
+    """Processor (PIL image processor, tokenizer, chat template) from a local folder or a cached hub id."""
+    try:
+        image_processor = Qwen2VLImageProcessorPil.from_pretrained(ref, local_files_only=not allow_download)
+        return ImageTextProcessor.from_pretrained(
+            ref, image_processor=image_processor, local_files_only=not allow_download
+        )
+    except (OSError, ValueError) as exc:
+        raise _not_found(ref, "processor", exc) from exc
+
+
+def load_base_model(
+    ref: str, *, device: torch.device, dtype: torch.dtype, allow_download: bool = False
+) -> Qwen3VLForConditionalGeneration:
+    try:
+        model = Qwen3VLForConditionalGeneration.from_pretrained(
+            ref, dtype=dtype, device_map=str(device), local_files_only=not allow_download
+        )
+    except (OSError, ValueError) as exc:
+        raise _not_found(ref, "base model", exc) from exc
+    return model.eval()
+
+
+def visual_thought_token_ids(tokenizer, tokens: VisualThoughtTokens = VisualThoughtTokens()) -> VisualThoughtTokenIds:
+    """Ids of the three visual-thought tokens; each must be one token of the tokenizer's vocabulary."""
+    ids = []
+    for text in (tokens.start, tokens.pad, tokens.end):
+        token_id = tokenizer.convert_tokens_to_ids(text)
+        if token_id is None or token_id == tokenizer.unk_token_id or tokenizer.convert_ids_to_tokens(token_id) != text:
+            raise ModelLoadError(f"visual-thought token {text!r} is not in the tokenizer's vocabulary")
+        ids.append(token_id)
+    return VisualThoughtTokenIds(*ids)
+
+
+def add_visual_thought_tokens(
+    model: Qwen3VLForConditionalGeneration, tokenizer, tokens: VisualThoughtTokens = VisualThoughtTokens()
+) -> VisualThoughtTokenIds:
+    """Make sure the tokenizer and the model know the visual-thought tokens; returns their ids.
+
+    Tokens the tokenizer lacks are added as special tokens and their embedding (and lm_head) rows are initialised
+    with ``init_visual_thought_rows``. Tokens already present keep their rows: those are trained. The embedding
+    matrix only grows when the new ids do not fit in its unused rows, and never shrinks.
+    """
+    missing = [t for t in (tokens.start, tokens.pad, tokens.end) if t not in tokenizer.get_vocab()]
+    if missing:
+        known_rows = len(tokenizer)
+        tokenizer.add_tokens([AddedToken(t, special=True, normalized=False) for t in missing], special_tokens=True)
+    ids = visual_thought_token_ids(tokenizer, tokens)
+    rows = model.get_input_embeddings().weight.shape[0]
+    if max(ids.as_tuple()) >= rows:
+        log.warning("growing the embedding matrix from %d rows to fit the visual-thought tokens", rows)
+        model.resize_token_embeddings(max(ids.as_tuple()) + 1, pad_to_multiple_of=64, mean_resizing=False)
+    if missing:
+        init_visual_thought_rows(model, ids, known_rows=known_rows)
+    return ids
+
+
+@torch.no_grad()
+def init_visual_thought_rows(model: Qwen3VLForConditionalGeneration, ids: VisualThoughtTokenIds, *, known_rows: int):
+    """Give new visual-thought tokens a start that is not arbitrary noise.
+
+    vt_start / vt_end copy the ``<|vision_start|>`` / ``<|vision_end|>`` rows (a delimiter of visual content);
+    vt_pad is the mean of the ``known_rows`` rows the tokenizer used before. The same holds for the lm_head rows:
+    vision_start is never a generation target in pretraining, so a fresh vt_start is rarely sampled until trained.
+    """
+    start_src, end_src = model.config.vision_start_token_id, model.config.vision_end_token_id
+    matrices = [model.get_input_embeddings().weight]
+    head = model.get_output_embeddings().weight
+    if head.data_ptr() != matrices[0].data_ptr() or head.device.type == "meta":
+        matrices.append(head)
+    for weight in matrices:  # [V, d]
+        weight[ids.start] = weight[start_src]
+        weight[ids.end] = weight[end_src]
+        weight[ids.pad] = weight[:known_rows].float().mean(dim=0).to(weight.dtype)
+
+
+def apply_adapter(model: Qwen3VLForConditionalGeneration, adapter_dir: str, *, merge: bool = True):
+    """Load a PEFT LoRA adapter (``save_pretrained`` layout) onto the model; merged into the weights by default."""
+    from peft import PeftModel
+
+    if not (Path(adapter_dir) / "adapter_config.json").is_file():
+        raise ModelLoadError(f"{adapter_dir}: not a PEFT adapter folder (no adapter_config.json)")
+    try:
+        peft_model = PeftModel.from_pretrained(model, adapter_dir, is_trainable=False)
+    except (OSError, ValueError, RuntimeError, KeyError) as exc:
+        raise ModelLoadError(f"cannot apply the adapter {adapter_dir}: {type(exc).__name__}: {exc}") from exc
+    return peft_model.merge_and_unload().eval() if merge else peft_model
+
+
+def stop_token_ids(model: Qwen3VLForConditionalGeneration, tokenizer) -> frozenset[int]:
+    """End-of-turn ids: the generation config's eos ids (Qwen: <|im_end|>, <|endoftext|>) and the tokenizer's eos."""
+    ids: set[int] = set()
+    config = model.generation_config if isinstance(model.generation_config, GenerationConfig) else None
+    eos = config.eos_token_id if config is not None else None
+    ids.update(eos if isinstance(eos, (list, tuple)) else [] if eos is None else [eos])
+    if tokenizer.eos_token_id is not None:
+        ids.add(tokenizer.eos_token_id)
+    if not ids:
+        raise ModelLoadError("neither the generation config nor the tokenizer names an end-of-sequence token")
+    return frozenset(ids)
+
+
+def check_processor_matches_model(processor: ImageTextProcessor, model: Qwen3VLForConditionalGeneration) -> None:
+    """The processor's image tokens must be the ids the model scatters image features into."""
+    config = model.config
+    pairs = {
+        "image_token_id": processor.image_token_id,
+        "vision_start_token_id": processor.vision_start_token_id,
+        "vision_end_token_id": processor.vision_end_token_id,
+    }
+    for key, processor_id in pairs.items():
+        if getattr(config, key) != processor_id:
+            raise ModelLoadError(
+                f"processor and model disagree on {key}: tokenizer says {processor_id}, config says "
+                f"{getattr(config, key)}"
+            )
+    patch = processor.image_processor.patch_size
+    merge = processor.image_processor.merge_size
+    vision = config.vision_config
+    if (patch, merge) != (vision.patch_size, vision.spatial_merge_size):
+        raise ModelLoadError(
+            f"image processor patch/merge size ({patch}, {merge}) differ from the vision tower's "
+            f"({vision.patch_size}, {vision.spatial_merge_size})"
+        )
+
+
+@dataclass
+class PlannerModel:
+    """Everything a checkpoint loads into: the model ready for inference and what decoding needs to know."""
+
+    model: Qwen3VLForConditionalGeneration
+    processor: ImageTextProcessor
+    visual_thought_ids: VisualThoughtTokenIds
+    num_latent_tokens: int  # K
+    prompt_style: str
+    stop_ids: frozenset[int]
+    think_close_id: Optional[int]
+    f_phi: Optional[ProjectionHead]
+    device: torch.device
+    dtype: torch.dtype
+    base_ref: str
+    adapter_ref: Optional[str]
+
+    @property
+    def tokenizer(self):
+        return self.processor.tokenizer
+
+
+def single_token_id(tokenizer, text: str) -> Optional[int]:
+    """The id of ``text`` when the tokenizer has it as one token, else None."""
+    token_id = tokenizer.convert_tokens_to_ids(text)
+    if token_id is None or token_id == tokenizer.unk_token_id:
+        return None
+    return token_id if tokenizer.convert_ids_to_tokens(token_id) == text else None
+
+
+def load_planner_model(
+    checkpoint_dir: str | Path,
+    manifest: Optional[Manifest] = None,
+    *,
+    device: Optional[str | torch.device] = None,
+    dtype: Optional[torch.dtype] = None,
+    allow_download: bool = False,
+) -> PlannerModel:
+    """Load a checkpoint for inference: base -> visual-thought tokens -> adapter (merged) -> f_phi."""
+    checkpoint_dir = Path(checkpoint_dir)
+    manifest = manifest or Manifest.load(checkpoint_dir)
+    if manifest.kind != "model" or not manifest.base_model:
+        raise ManifestError(f"{checkpoint_dir}: a model checkpoint needs kind 'model' and a base_model")
+    device, dtype = select_device(device, dtype)
+    base_ref = resolve_ref(checkpoint_dir, manifest.base_model)
+    processor = load_processor(resolve_ref(checkpoint_dir, manifest.processor or manifest.base_model),
+                               allow_download=allow_download)
+    model = load_base_model(base_ref, device=device, dtype=dtype, allow_download=allow_download)
+    check_processor_matches_model(processor, model)
+    vt_ids = add_visual_thought_tokens(model, processor.tokenizer, manifest.visual_thought_tokens)
+    adapter_ref = None
+    if manifest.adapter:
+        adapter_ref = str((checkpoint_dir / manifest.adapter).resolve())
+        model = apply_adapter(model, adapter_ref)
+    f_phi = None
+    if manifest.projection_head:
+        f_phi = load_projection_head(checkpoint_dir / manifest.projection_head, device=device)
+        hidden = model.config.text_config.hidden_size
+        if f_phi.config.in_features != hidden:
+            raise ModelLoadError(
+                f"projection head takes {f_phi.config.in_features}-d states but the model's hidden size is {hidden}"
+            )
+    return PlannerModel(
+        model=model,
+        processor=processor,
+        visual_thought_ids=vt_ids,
+        num_latent_tokens=manifest.num_latent_tokens,
+        prompt_style=manifest.prompt_style,
+        stop_ids=stop_token_ids(model, processor.tokenizer),
+        think_close_id=single_token_id(processor.tokenizer, THINK_CLOSE),
+        f_phi=f_phi,
+        device=device,
+        dtype=dtype,
+        base_ref=base_ref,
+        adapter_ref=adapter_ref,
+    )
