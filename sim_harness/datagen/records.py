@@ -1,0 +1,111 @@
+"""What a dataset folder holds, line by line.
+
+``demonstrations.jsonl`` is the simulated part: one line per instance index, a replayed expert demonstration with
+its annotated subgoals and the observation after every action (or why the instance was skipped). ``examples.jsonl``
+is one modality variant of it: one line per training example, derived without touching the simulator again.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from apivot_client.models import SceneObject
+
+from .skeleton import ConstraintType, Placement, PlacementMetrics, Purpose, Subgoal, SubgoalKind
+
+Modality = Literal["text", "visual_thought"]
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class StateRecord(_Record):
+    """The observation after ``t`` actions of the demonstration."""
+
+    t: int
+    image: str  # relative to the dataset folder
+    objects: list[SceneObject]
+    constraints: list[str]
+
+
+class DemonstrationRecord(_Record):
+    status: Literal["ok"] = "ok"
+    index: int  # instance index in the suite
+    suite: str
+    seed: int
+    family: str
+    goal: str
+    n_arms: int
+    occupancy_ratio: float
+    n_prerequisites: int
+    sorting_regime: Optional[str] = None
+    plan: list[str]  # the expert's actions as answer lines, replayed to success
+    subgoals: list[Subgoal]
+    states: list[StateRecord]  # the rendered scenes: every start state and the state after each subgoal
+    starts: list[int]  # the example start states t (0 alone when mid-episode examples are off)
+    excluded_starts: int = 0  # start states left out because their remaining plan names an object not observed
+
+
+class SkippedRecord(_Record):
+    status: Literal["skipped"] = "skipped"
+    index: int
+    suite: str
+    seed: int
+    reason: str
+
+
+DemonstrationLine = Union[DemonstrationRecord, SkippedRecord]
+
+
+class ExampleStep(_Record):
+    """One reasoning step of an example's trace; its visual thought (if any) is aligned to ``future_image``."""
+
+    subgoal: SubgoalKind
+    placement: Optional[Placement] = None
+    purpose: Purpose
+    constraint_type: ConstraintType
+    tightness: float
+    modality: Modality
+    future_image: str  # the observation once this subgoal is achieved
+    object: str
+    target: Optional[str] = None
+    actions: list[str]  # this step's answer lines (a held object's step has only its place)
+    metrics: Optional[PlacementMetrics] = None
+
+
+class ExampleRecord(_Record):
+    id: str
+    suite: str
+    seed: int
+    index: int  # the instance
+    t: int  # actions of the demonstration already executed at the example's start
+    family: str
+    goal: str
+    objects: list[SceneObject]
+    constraints: list[str]
+    n_arms: int
+    image: str  # the observation the planner is given
+    style: Literal["apivot", "text"]
+    k: int = Field(..., description="pad tokens per visual thought")
+    trace: str
+    plan: list[str]
+    steps: list[ExampleStep]
+    occupancy_ratio: float
+    n_prerequisites: int
+    sorting_regime: Optional[str] = None
+
+
+__all__ = [
+    "DemonstrationLine",
+    "DemonstrationRecord",
+    "ExampleRecord",
+    "ExampleStep",
+    "Modality",
+    "PlacementMetrics",
+    "SkippedRecord",
+    "StateRecord",
+    "Subgoal",
+]
