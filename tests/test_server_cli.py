@@ -1,0 +1,90 @@
+"""`python -m server` and `scripts/demo.py` as a user runs them: real processes on free loopback ports."""
+
+import os
+import socket
+import subprocess
+import sys
+
+import httpx
+import pytest
+
+from apivot_client import AuthenticationError, PlannerClient
+from planner.manifest import Manifest
+from server.__main__ import openapi_yaml
+
+from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, ROOT
+
+SERVER = [sys.executable, "-m", "server"]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def run(args, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=120, **kwargs)
+
+
+def test_serves_with_the_api_key_from_the_environment_and_stops_cleanly():
+    port = free_port()
+    env = dict(os.environ, APIVOT_API_KEY="env-key")
+    process = subprocess.Popen(
+        SERVER + ["--checkpoint", f"floor={RANDOM_CHECKPOINT}", "--port", str(port), "--log-level", "warning"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        url = f"http://127.0.0.1:{port}"
+        with PlannerClient(url, api_key="env-key") as client:
+            client.wait_ready(timeout=60)
+            assert client.planners().default == "floor"
+        with PlannerClient(url, api_key="other") as wrong, pytest.raises(AuthenticationError):
+            wrong.planners()
+        assert httpx.get(url + "/health").status_code == 200
+    finally:
+        process.terminate()
+        _, stderr = process.communicate(timeout=30)
+    # uvicorn shuts down gracefully, then re-raises the SIGTERM it caught (status -15), as a signalled process should
+    assert process.returncode in (0, -15) and "Traceback" not in stderr, stderr
+
+
+def test_a_folder_without_a_manifest_exits_2_naming_it(tmp_path):
+    result = run(SERVER + ["--checkpoint", str(tmp_path), "--port", str(free_port())])
+    assert result.returncode == 2 and "no planner.json" in result.stderr and str(tmp_path) in result.stderr
+
+
+def test_no_checkpoint_is_a_usage_error():
+    result = run(SERVER)
+    assert result.returncode == 2 and "--checkpoint" in result.stderr
+
+
+def test_the_same_name_twice_is_refused():
+    result = run(SERVER + ["--checkpoint", str(RANDOM_CHECKPOINT), "--checkpoint", str(RANDOM_CHECKPOINT)])
+    assert result.returncode == 2 and "given twice" in result.stderr
+
+
+def test_a_planner_that_fails_to_load_stops_the_server_with_status_1(tmp_path):
+    Manifest(name="broken", kind="random", options={"max_actions": 0}).save(tmp_path)
+    result = run(SERVER + ["--checkpoint", str(tmp_path), "--port", str(free_port()), "--log-level", "warning"])
+    assert result.returncode == 1 and "max_actions" in result.stderr
+
+
+def test_openapi_command_writes_the_generated_schema(tmp_path):
+    out = tmp_path / "openapi.yaml"
+    result = run(SERVER + ["openapi", "--out", str(out)])
+    assert result.returncode == 0, result.stderr
+    assert out.read_text() == openapi_yaml()
+
+
+def test_demo_prints_the_trace_and_the_parsed_actions():
+    result = run([sys.executable, "scripts/demo.py", "--checkpoint", str(RANDOM_CHECKPOINT), "--timeout", "60"])
+    assert result.returncode == 0, result.stderr
+    assert "--- trace (random" in result.stdout and "--- parsed actions ---" in result.stdout
+    assert "usage:" in result.stdout
+
+
+def test_demo_fails_when_the_server_cannot_start(tmp_path):
+    Manifest(name="broken", kind="random", options={"max_actions": 0}).save(tmp_path)
+    result = run([sys.executable, "scripts/demo.py", "--checkpoint", str(tmp_path), "--timeout", "60"])
+    assert result.returncode == 1 and "server exited" in result.stderr
