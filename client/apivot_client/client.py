@@ -82,36 +82,10 @@ def _raise_for_status(response: httpx.Response) -> None:
     )
 
 
-class _ClientSettings:
-    def __init__(
-        self,
-        base_url: str,
-        api_key: Optional[str],
-        timeout: float,
-        max_retries: int,
-        backoff_s: float,
-        max_backoff_s: float,
-    ):
-        if max_retries < 0:
-            raise ValueError("max_retries must be >= 0")
-        self.base_url = base_url.rstrip("/")
-        api_key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
-        self.headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
-        self.timeout = timeout
-        self.max_retries = max_retries
-        self.backoff_s = backoff_s
-        self.max_backoff_s = max_backoff_s
+class _ClientBase:
+    """What the two twins share: settings, auth header, the retry schedule. Only the I/O differs."""
 
-    def retry_delay(self, attempt: int, error: ServiceUnavailableError) -> Optional[float]:
-        """Seconds to wait before retry ``attempt`` (0-based), or None when retries are spent."""
-        if attempt >= self.max_retries:
-            return None
-        backoff = self.backoff_s * (2**attempt)
-        return min(self.max_backoff_s, max(backoff, error.retry_after or 0.0))
-
-
-class PlannerClient:
-    """Blocking client. Use as a context manager, or call ``close()``."""
+    _http_class: type = httpx.Client
 
     def __init__(
         self,
@@ -123,10 +97,29 @@ class PlannerClient:
         backoff_s: float = 0.5,
         max_backoff_s: float = 10.0,
     ):
-        self._settings = _ClientSettings(base_url, api_key, timeout, max_retries, backoff_s, max_backoff_s)
-        self._http = httpx.Client(
-            base_url=self._settings.base_url, headers=self._settings.headers, timeout=timeout
-        )
+        if max_retries < 0:
+            raise ValueError("max_retries must be >= 0")
+        self.base_url = base_url.rstrip("/")
+        self.max_retries = max_retries
+        self.backoff_s = backoff_s
+        self.max_backoff_s = max_backoff_s
+        api_key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self._http = self._http_class(base_url=self.base_url, headers=headers, timeout=timeout)
+
+    def _retry_delay(self, attempt: int, error: ServiceUnavailableError) -> Optional[float]:
+        """Seconds to wait before retry ``attempt`` (0-based), or None when retries are spent."""
+        if attempt >= self.max_retries:
+            return None
+        backoff = self.backoff_s * (2**attempt)
+        return min(self.max_backoff_s, max(backoff, error.retry_after or 0.0))
+
+    def _connection_error(self, method: str, path: str, exc: Exception) -> PlannerConnectionError:
+        return PlannerConnectionError(f"{method} {self.base_url}{path}: {exc!r}")
+
+
+class PlannerClient(_ClientBase):
+    """Blocking client. Use as a context manager, or call ``close()``."""
 
     def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         attempt = 0
@@ -136,9 +129,9 @@ class PlannerClient:
                 _raise_for_status(response)
                 return response
             except httpx.TransportError as exc:
-                raise PlannerConnectionError(f"{method} {self._settings.base_url}{path}: {exc!r}") from exc
+                raise self._connection_error(method, path, exc) from exc
             except ServiceUnavailableError as error:
-                delay = self._settings.retry_delay(attempt, error)
+                delay = self._retry_delay(attempt, error)
                 if delay is None:
                     raise
                 time.sleep(delay)
@@ -170,7 +163,7 @@ class PlannerClient:
         except ServiceUnavailableError:
             return False
         except httpx.TransportError as exc:
-            raise PlannerConnectionError(f"GET {self._settings.base_url}/ready: {exc!r}") from exc
+            raise self._connection_error("GET", "/ready", exc) from exc
 
     def wait_ready(self, timeout: float = 120.0, poll_s: float = 0.1) -> None:
         """Block until /ready answers 200; connection failures (a server still starting) count as not yet."""
@@ -182,7 +175,7 @@ class PlannerClient:
             except PlannerConnectionError:
                 pass
             if time.monotonic() > deadline:
-                raise PlannerConnectionError(f"{self._settings.base_url} not ready after {timeout:g} s")
+                raise PlannerConnectionError(f"{self.base_url} not ready after {timeout:g} s")
             time.sleep(poll_s)
 
     def close(self) -> None:
@@ -195,23 +188,10 @@ class PlannerClient:
         self.close()
 
 
-class AsyncPlannerClient:
-    """The asyncio twin of PlannerClient: the same methods, awaited."""
+class AsyncPlannerClient(_ClientBase):
+    """The asyncio twin of PlannerClient: the same constructor and methods, awaited."""
 
-    def __init__(
-        self,
-        base_url: str,
-        api_key: Optional[str] = None,
-        timeout: float = DEFAULT_TIMEOUT_S,
-        *,
-        max_retries: int = 3,
-        backoff_s: float = 0.5,
-        max_backoff_s: float = 10.0,
-    ):
-        self._settings = _ClientSettings(base_url, api_key, timeout, max_retries, backoff_s, max_backoff_s)
-        self._http = httpx.AsyncClient(
-            base_url=self._settings.base_url, headers=self._settings.headers, timeout=timeout
-        )
+    _http_class = httpx.AsyncClient
 
     async def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         attempt = 0
@@ -221,9 +201,9 @@ class AsyncPlannerClient:
                 _raise_for_status(response)
                 return response
             except httpx.TransportError as exc:
-                raise PlannerConnectionError(f"{method} {self._settings.base_url}{path}: {exc!r}") from exc
+                raise self._connection_error(method, path, exc) from exc
             except ServiceUnavailableError as error:
-                delay = self._settings.retry_delay(attempt, error)
+                delay = self._retry_delay(attempt, error)
                 if delay is None:
                     raise
                 await asyncio.sleep(delay)
@@ -253,7 +233,7 @@ class AsyncPlannerClient:
         except ServiceUnavailableError:
             return False
         except httpx.TransportError as exc:
-            raise PlannerConnectionError(f"GET {self._settings.base_url}/ready: {exc!r}") from exc
+            raise self._connection_error("GET", "/ready", exc) from exc
 
     async def wait_ready(self, timeout: float = 120.0, poll_s: float = 0.1) -> None:
         deadline = time.monotonic() + timeout
@@ -264,7 +244,7 @@ class AsyncPlannerClient:
             except PlannerConnectionError:
                 pass
             if time.monotonic() > deadline:
-                raise PlannerConnectionError(f"{self._settings.base_url} not ready after {timeout:g} s")
+                raise PlannerConnectionError(f"{self.base_url} not ready after {timeout:g} s")
             await asyncio.sleep(poll_s)
 
     async def aclose(self) -> None:
