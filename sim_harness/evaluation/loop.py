@@ -40,11 +40,14 @@ def split_suite(suite: str) -> tuple[str, str]:
     return family, split
 
 
-def expert_plan_length(env) -> int:
-    """The length of the expert's plan from the episode's initial state (it defines the default step limit)."""
+def reference_plan(instance, env) -> list:
+    """The expert's plan from the episode's initial state (its length sets the default step limit). Suite
+    instances carry it, since drawing one runs the expert; other instances are planned here."""
+    if instance.reference_plan:
+        return list(instance.reference_plan)
     from sim_harness.expert import ExpertPlanner
 
-    return len(ExpertPlanner().plan(env))
+    return list(ExpertPlanner().plan(env))
 
 
 def run_episode(
@@ -58,7 +61,8 @@ def run_episode(
     instance = make_instance(suite, index, seed)
     env = KitchenEnv(instance, image_size=limits.image_size)
     try:
-        reference_length = expert_plan_length(env)
+        reference = reference_plan(instance, env)
+        reference_length = len(reference)
         max_steps = limits.max_steps if limits.max_steps is not None else default_max_steps(reference_length)
         episode = Episode(
             index=index,
@@ -67,6 +71,7 @@ def run_episode(
             planner_seed=planner_seed(seed, index),
             instance=instance,
             env=env,
+            reference_plan=reference,
         )
         planner.start_episode(episode)
         steps, failure_reason = _run_steps(planner, episode, env, max_steps, limits.episode_timeout_s, started)
@@ -103,10 +108,10 @@ def run_episode(
         server_errors=sum(s.server_errors for s in steps),
         planner_ms=sum(s.latency_ms for s in steps),
         wall_s=time.monotonic() - started,
-        occupancy_ratio=getattr(instance, "occupancy_ratio", None),
-        n_prerequisites=getattr(instance, "n_prerequisites", None),
-        sorting_regime=getattr(instance, "sorting_regime", None),
-        n_arms=getattr(instance, "n_arms", None),
+        occupancy_ratio=instance.occupancy_ratio,
+        n_prerequisites=instance.n_prerequisites,
+        sorting_regime=instance.sorting_regime,
+        n_arms=instance.n_arms,
     )
     return record, steps
 

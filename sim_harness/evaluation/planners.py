@@ -59,6 +59,7 @@ class Episode:
     planner_seed: int
     instance: "TaskInstance"
     env: "KitchenEnv"
+    reference_plan: list = field(default_factory=list)  # the expert's plan from the initial state (privileged)
 
     def call_seed(self, step: int) -> int:
         """The seed sent with call `step`: distinct per step, so a seeded stochastic planner does not repeat the
@@ -197,7 +198,7 @@ class ExpertEpisodePlanner(EpisodePlanner):
         return {"planner": "expert", "privileged": True}
 
     def start_episode(self, episode: Episode) -> None:
-        self._remaining = []
+        self._remaining = list(episode.reference_plan)  # already planned from this very state by the loop
 
     def plan(self, observation: Any, episode: Episode, step: int) -> PlannerReply:
         started = time.perf_counter()

@@ -15,7 +15,7 @@ from apivot_client.models import InvalidAction, TraceStep, Usage
 RUN_SCHEMA = "apivot-run/1"
 
 # Why an episode ended without success.
-FailureReason = Literal["max_steps", "wall_time", "server_unavailable", "env_error"]
+FailureReason = Literal["max_steps", "wall_time", "server_unavailable"]
 
 
 class _Record(BaseModel):

@@ -174,11 +174,23 @@ def run_eval(config: EvalConfig) -> dict:
         planner.close()
 
 
+def _harness_failure(config: EvalConfig, index: int, exc: BaseException) -> EvalError:
+    # The simulator or the expert broke, not the planner: stop rather than count it as a planner's failure.
+    return EvalError(
+        f"episode {index} of {config.suite} (seed {config.seed}) failed inside the harness: {exc!r}; "
+        f"the finished episodes are kept in {config.out}"
+    )
+
+
 def _run_inline(
     planner: EpisodePlanner, config: EvalConfig, todo: list[int]
 ) -> Iterator[tuple[EpisodeRecord, list[StepRecord]]]:
     for index in todo:
-        yield run_episode(planner, config.suite, index, config.seed, config.limits)
+        try:
+            result = run_episode(planner, config.suite, index, config.seed, config.limits)
+        except Exception as exc:
+            raise _harness_failure(config, index, exc) from exc
+        yield result
 
 
 # -- worker processes
@@ -207,20 +219,27 @@ def _run_pool(config: EvalConfig, todo: list[int]) -> Iterator[tuple[EpisodeReco
         initargs=(config.harness_planner, config.planner),
     ) as pool:
         pending = iter(todo)
-        in_flight = set()
+        in_flight: dict = {}
+
+        def submit_next() -> None:
+            index = next(pending, None)
+            if index is not None:
+                in_flight[pool.submit(_worker_episode, config.suite, index, config.seed, config.limits)] = index
+
         try:
             # Keep only `workers` episodes in flight, so an interruption loses at most that many.
-            for index in pending:
-                in_flight.add(pool.submit(_worker_episode, config.suite, index, config.seed, config.limits))
-                if len(in_flight) >= workers:
-                    break
+            for _ in range(workers):
+                submit_next()
             while in_flight:
-                done, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+                done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
                 for future in done:
-                    yield future.result()
-                    nxt = next(pending, None)
-                    if nxt is not None:
-                        in_flight.add(pool.submit(_worker_episode, config.suite, nxt, config.seed, config.limits))
+                    index = in_flight.pop(future)
+                    try:
+                        result = future.result()
+                    except Exception as exc:
+                        raise _harness_failure(config, index, exc) from exc
+                    yield result
+                    submit_next()
         finally:
             for future in in_flight:
                 future.cancel()
