@@ -62,7 +62,7 @@ def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
     if exc.status_code == 400:  # FastAPI: the body could not be read as JSON at all (e.g. a 5000-digit number)
         return error_response(ApiError(400, "invalid_json", "the request body is not valid JSON"))
     code = _STATUS_CODES.get(exc.status_code, "invalid_request" if exc.status_code < 500 else "internal_error")
-    message = exc.detail if exc.status_code != 404 else f"no route {request.method} {request.url.path}"
+    message = exc.detail if exc.status_code != 404 else f"no route {request.method} {request.url.path[:200]}"
     return error_response(ApiError(exc.status_code, code, str(message), headers=exc.headers))
 
 

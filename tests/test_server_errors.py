@@ -144,6 +144,9 @@ WRONG_ROUTES = [
     ("GET", "/plans", 404, "not_found"),
     ("POST", "/v2/plan", 404, "not_found"),
     ("GET", "/%00", 404, "not_found"),
+    ("GET", "/" + "a" * 5000, 404, "not_found"),
+    ("OPTIONS", "/plan", 405, "method_not_allowed"),
+    ("PATCH", "/v1/chat/completions", 405, "method_not_allowed"),
 ]
 
 
@@ -189,10 +192,13 @@ def test_declared_length_over_the_limit_is_refused_before_reading(url):
     host, port = url.removeprefix("http://").split(":")
     with socket.create_connection((host, int(port)), timeout=10) as conn:
         conn.sendall(
-            f"POST /plan HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+            f"POST /plan HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\nConnection: close\r\n"
             f"Content-Length: {MAX_BODY + 1}\r\n\r\n{{}}".encode()
         )
-        head, _, body = conn.recv(65536).partition(b"\r\n\r\n")
+        received = b""
+        while chunk := conn.recv(65536):  # the server answers without waiting for the rest, then closes
+            received += chunk
+    head, _, body = received.partition(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 413 ")
     assert ErrorBody.model_validate_json(body).error.code == "body_too_large"
 

@@ -45,7 +45,7 @@ def test_chat_completion_is_the_plan_of_the_same_request(server, client):
     plan = httpx.post(
         server.url + "/plan",
         json=plan_body(planner="floor", seed=4, constraints=CONSTRAINTS),
-        headers={"Authorization": "Bearer sk-local"},
+        headers=AUTH,
     ).json()
     choice = completion.choices[0]
     assert choice.message.role == "assistant" and choice.message.content == plan["trace"]
@@ -86,6 +86,41 @@ def test_errors_arrive_as_the_openai_clients_own_exceptions(server, client):
         client.chat.completions.create(model="random", messages=_messages(_prompt(), "data:image/png;base64,@@"))
     with pytest.raises(openai.AuthenticationError):
         openai.OpenAI(base_url=server.url + "/v1", api_key="wrong", max_retries=0).models.list()
+
+
+AUTH = {"Authorization": "Bearer sk-local"}
+RAW_CASES = [
+    ("no-model", {"messages": [{"role": "user", "content": "x"}]}, 422, "missing_field", "model"),
+    ("no-messages", {"model": "random", "messages": []}, 422, "invalid_request", "messages"),
+    ("content-a-number", {"model": "random", "messages": [{"role": "user", "content": 5}]}, 422, "invalid_request",
+     "messages.0.content.str"),
+    ("image-part-without-url", {"model": "random", "messages": [{"role": "user", "content": [{"type": "image_url"}]}]},
+     422, "invalid_request", "messages"),
+    ("no-user-message", {"model": "random", "messages": [{"role": "system", "content": "x"}]}, 422, "invalid_request",
+     "messages"),
+    ("n-2", {"model": "random", "n": 2, "messages": [{"role": "user", "content": "x"}]}, 400, "unsupported_feature",
+     "n"),
+    ("temperature-9", {"model": "random", "temperature": 9, "messages": [{"role": "user", "content": "x"}]}, 422,
+     "invalid_request", "temperature"),
+]
+
+
+@pytest.mark.parametrize("body,status,code,field", [c[1:] for c in RAW_CASES], ids=[c[0] for c in RAW_CASES])
+def test_bad_chat_requests_get_the_error_body(server, body, status, code, field):
+    response = httpx.post(server.url + "/v1/chat/completions", json=body, headers=AUTH)
+    assert response.status_code == status, response.text
+    error = response.json()["error"]
+    assert (error["code"], error["field"]) == (code, field) and error["message"]
+
+
+def test_a_prompt_whose_objects_break_the_schema_names_the_field(server):
+    objects = [SceneObject(name="bowl_1", point=(10, 10))]
+    prompt = build_prompt("text", goal=GOAL, objects=objects).replace("bowl_1: [10, 10]", "bowl_1: [10, 5000]")
+    response = httpx.post(server.url + "/v1/chat/completions", headers=AUTH,
+                          json={"model": "random", "messages": _messages(prompt)})
+    assert response.status_code == 422
+    assert response.json()["error"]["field"] == "objects.0.point.1"
+    assert response.json()["error"]["message"].startswith("from the prompt:")
 
 
 names = st.lists(st.from_regex(r"[a-z]{1,8}_[0-9]{1,2}", fullmatch=True), min_size=1, max_size=5, unique=True)
