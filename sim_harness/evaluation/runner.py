@@ -14,7 +14,7 @@ import sys
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 from tqdm import tqdm
 
@@ -129,8 +129,10 @@ def run_summary(manifest: Manifest, episodes: list[EpisodeRecord], planned: int)
     }
 
 
-def run_eval(config: EvalConfig) -> dict:
-    """Run (or resume) an evaluation; returns its summary. Interrupting it loses only the episodes in flight."""
+def run_eval(config: EvalConfig, on_episode: Optional[Callable[[EpisodeRecord], None]] = None) -> dict:
+    """Run (or resume) an evaluation; returns its summary. Interrupting it loses only the episodes in flight.
+
+    `on_episode` is called with each episode once it is logged (a live view, or a test's hook)."""
     if config.episodes < 1:
         raise EvalError(f"--episodes must be >= 1, got {config.episodes}")
     if config.workers < 1:
@@ -164,6 +166,8 @@ def run_eval(config: EvalConfig) -> dict:
                     run.write_summary(run_summary(manifest, episodes, config.episodes))
                     bar.update(1)
                     bar.set_postfix(success=f"{sum(e.success for e in episodes)}/{len(episodes)}")
+                    if on_episode is not None:
+                        on_episode(record)
             finally:
                 bar.close()
                 summary = run_summary(manifest, episodes, config.episodes)
