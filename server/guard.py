@@ -21,6 +21,10 @@ OPEN_PATHS = frozenset({"/health"})
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
 
 
+def _unauthorized(message: str) -> ApiError:
+    return ApiError(401, "unauthorized", message, headers={"WWW-Authenticate": "Bearer"})
+
+
 def request_state(scope: Scope) -> dict:
     """The per-request dict Starlette exposes as ``request.state`` (routes put the planner name and id here)."""
     return scope.setdefault("state", {})
@@ -55,10 +59,8 @@ class Guard:
             if message["type"] == "http.response.start":
                 started = True
                 # A route may have replaced the id (the body's request_id); the header always matches the response.
-                message.setdefault("headers", [])
-                message["headers"] = list(message["headers"]) + [
-                    (REQUEST_ID_HEADER.encode(), state["request_id"].encode())
-                ]
+                id_header = (REQUEST_ID_HEADER.encode(), state["request_id"].encode())
+                message["headers"] = [*message.get("headers", []), id_header]
                 self.on_response(scope, message["status"])
             await send(message)
 
@@ -76,10 +78,9 @@ class Guard:
             return
         scheme, _, token = headers.get("authorization", "").partition(" ")
         if scheme.lower() != "bearer" or not token.strip():
-            raise ApiError(401, "unauthorized", "missing bearer token: send 'Authorization: Bearer <key>'",
-                           headers={"WWW-Authenticate": "Bearer"})
+            raise _unauthorized("missing bearer token: send 'Authorization: Bearer <key>'")
         if not hmac.compare_digest(token.strip().encode(), self.api_key.encode()):
-            raise ApiError(401, "unauthorized", "wrong API key", headers={"WWW-Authenticate": "Bearer"})
+            raise _unauthorized("wrong API key")
 
     def _too_large(self) -> ApiError:
         return ApiError(413, "body_too_large", f"request body is over the limit of {self.max_body_bytes} bytes")
