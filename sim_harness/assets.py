@@ -1,0 +1,61 @@
+"""Generated URDF text for the scene's bodies: every shape a primitive, nothing read from disk or downloaded."""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Optional
+
+from .scene import RGBA, ObjectSpec, Primitive
+
+
+def _geometry(s: Primitive) -> str:
+    if s.kind == "box":
+        hx, hy, hz = s.size
+        return f'<box size="{2 * hx:.6f} {2 * hy:.6f} {2 * hz:.6f}"/>'
+    if s.kind == "cylinder":
+        return f'<cylinder radius="{s.size[0]:.6f}" length="{s.size[1]:.6f}"/>'
+    if s.kind == "sphere":
+        return f'<sphere radius="{s.size[0]:.6f}"/>'
+    return f'<capsule radius="{s.size[0]:.6f}" length="{s.size[1]:.6f}"/>'
+
+
+def _origin(s: Primitive) -> str:
+    x, y, z = s.xyz
+    pitch = math.pi / 2 if s.lying else 0.0
+    return f'<origin xyz="{x:.6f} {y:.6f} {z:.6f}" rpy="0 {pitch:.6f} {s.yaw:.6f}"/>'
+
+
+def _link(name: str, shapes: Iterable[Primitive], rgba: RGBA) -> str:
+    parts = [f'<link name="{name}">',
+             '<inertial><mass value="0.1"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/>'
+             '</inertial>']
+    for i, s in enumerate(shapes):
+        r, g, b, a = s.rgba or rgba
+        parts.append(
+            f'<visual>{_origin(s)}<geometry>{_geometry(s)}</geometry>'
+            f'<material name="{name}_m{i}"><color rgba="{r:.4f} {g:.4f} {b:.4f} {a:.4f}"/></material></visual>'
+        )
+        if s.collide:
+            parts.append(f"<collision>{_origin(s)}<geometry>{_geometry(s)}</geometry></collision>")
+    parts.append("</link>")
+    return "".join(parts)
+
+
+def object_urdf(spec: ObjectSpec) -> str:
+    """One body; the minifridge gets a second link, its door, on a revolute joint."""
+    links = [_link("base", spec.shapes, spec.rgba)]
+    joints = []
+    if spec.door is not None:
+        d = spec.door
+        links.append(_link("door", d.shapes, d.rgba))
+        hx, hy, hz = d.hinge
+        joints.append(
+            '<joint name="door_hinge" type="revolute"><parent link="base"/><child link="door"/>'
+            f'<origin xyz="{hx:.6f} {hy:.6f} {hz:.6f}" rpy="0 0 0"/><axis xyz="0 0 {d.axis_sign:.1f}"/>'
+            f'<limit lower="0" upper="{max(d.open_angle, 0.01) + 0.2:.6f}" effort="10" velocity="1"/></joint>'
+        )
+    return f'<?xml version="1.0"?><robot name="{spec.name}">{"".join(links)}{"".join(joints)}</robot>'
+
+
+def scenery_urdf(shapes: Iterable[Primitive], rgba: Optional[RGBA] = None) -> str:
+    return f'<?xml version="1.0"?><robot name="scenery">{_link("base", shapes, rgba or (0.7, 0.7, 0.7, 1))}</robot>'
