@@ -131,7 +131,6 @@ def test_a_server_that_goes_away_ends_episodes_without_crashing_and_resume_rerun
     assert_consistent(out, 3)
 
 
-@pytest.mark.slow
 def test_an_interrupted_expert_run_resumes_without_duplicate_or_lost_episodes(tmp_path):
     out = tmp_path / "expert"
     command = [sys.executable, "-m", "sim_harness", "expert", "--suite", "containment/id", "--episodes", "6",

@@ -1,4 +1,5 @@
-"""The evaluator's commands: `eval`, `expert` and `report`, registered on the harness's typer app."""
+"""The evaluator's commands `eval`, `expert` and `report`, added to the harness's typer app on import
+(`sim_harness.cli` imports this module before it runs)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
+
+from sim_harness.cli import app
 
 from .loop import EpisodeLimits
 from .planners import PlannerConfig, PlannerConfigError, planner_kinds
@@ -58,6 +61,7 @@ def _run(config: EvalConfig) -> None:
     typer.echo(f"wrote {config.out}/summary.json")
 
 
+@app.command("eval")
 def eval_command(
     suite: str = typer.Option(..., help="Suite to run, e.g. containment/id."),
     out: Path = typer.Option(..., help="Run folder (manifest.json, steps.jsonl, episodes.jsonl, summary.json)."),
@@ -111,6 +115,7 @@ def eval_command(
     ))
 
 
+@app.command("expert")
 def expert_command(
     suite: str = typer.Option(..., help="Suite to run, e.g. containment/id."),
     out: Path = typer.Option(..., help="Run folder."),
@@ -132,6 +137,7 @@ def expert_command(
     ))
 
 
+@app.command("report")
 def report_command(
     runs: List[str] = typer.Argument(..., help="Run folders, each DIR or DIR=LABEL."),
     out: Path = typer.Option(..., help="Folder for the markdown report and its PNG plots."),
@@ -148,11 +154,4 @@ def report_command(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     typer.echo(f"wrote {path}")
-
-
-def register(app: typer.Typer) -> None:
-    """Add the evaluator's commands to the harness CLI."""
-    app.command("eval")(eval_command)
-    app.command("expert")(expert_command)
-    app.command("report")(report_command)
 
