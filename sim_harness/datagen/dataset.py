@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Literal, Optional
 
@@ -38,7 +38,7 @@ EXAMPLES = "examples.jsonl"
 STATS = "stats.json"
 LLM_CACHE = "llm_expansions.jsonl"
 
-_LINE = TypeAdapter(DemonstrationLine)
+LINE = TypeAdapter(DemonstrationLine)
 
 
 class DatasetError(Exception):
@@ -81,7 +81,7 @@ class DemonstrationLog:
                 try:
                     if not line.endswith(b"\n"):
                         raise ValueError("torn")
-                    self.lines.append(_LINE.validate_json(line))
+                    self.lines.append(LINE.validate_json(line))
                 except (ValueError, ValidationError) as exc:
                     if keep + len(line) < len(raw):
                         raise DatasetError(f"{self.path}: line {number} is damaged ({exc}); regenerate the dataset") from exc
@@ -116,7 +116,7 @@ def read_demonstrations(folder: Path) -> list[DemonstrationLine]:
     lines = []
     for number, raw in enumerate(path.read_text().splitlines(), start=1):
         try:
-            lines.append(_LINE.validate_json(raw))
+            lines.append(LINE.validate_json(raw))
         except ValidationError as exc:
             raise DatasetError(f"{path}: line {number} is not a demonstration record ({exc.error_count()} errors)") from exc
     return lines
@@ -238,7 +238,3 @@ def _reasons(skipped: Iterable[SkippedRecord]) -> dict[str, int]:
         key = record.reason.split(":")[0]
         counts[key] = counts.get(key, 0) + 1
     return dict(sorted(counts.items()))
-
-
-def config_dict(config: VariantConfig) -> dict[str, Any]:
-    return json.loads(json.dumps(asdict(config), default=str))

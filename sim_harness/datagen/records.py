@@ -39,7 +39,7 @@ class DemonstrationRecord(_Record):
     family: str
     goal: str
     n_arms: int
-    occupancy_ratio: float
+    occupancy_ratio: Optional[float]  # None for a hand-built instance, whose ratio is not measured
     n_prerequisites: int
     sorting_regime: Optional[str] = None
     plan: list[str]  # the expert's actions as answer lines, replayed to success
@@ -93,7 +93,7 @@ class ExampleRecord(_Record):
     trace: str
     plan: list[str]
     steps: list[ExampleStep]
-    occupancy_ratio: float
+    occupancy_ratio: Optional[float]
     n_prerequisites: int
     sorting_regime: Optional[str] = None
 

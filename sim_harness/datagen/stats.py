@@ -49,7 +49,7 @@ class TokenCounter:
 
 def _summary(values: Sequence[float]) -> dict[str, float]:
     if not values:
-        return {"mean": 0.0, "median": 0.0, "min": 0.0, "max": 0.0}
+        return {"mean": 0.0, "median": 0.0, "p95": 0.0, "min": 0.0, "max": 0.0}
     ordered = sorted(values)
     return {
         "mean": round(statistics.fmean(ordered), 3),

@@ -1,0 +1,138 @@
+"""``python -m sim_harness datagen``: generate a reference-trace dataset, or write another modality variant of one.
+
+    python -m sim_harness datagen --suite containment/train --n 2000 --seed 0 --workers 2 --out data/contain
+    python -m sim_harness datagen variant --src data/contain --modality adaptive --share 0.5 --out data/contain-50
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from .dataset import DatasetError, VariantConfig, write_variant
+from .llm_expand import LLMExpanderConfig
+from .modality import STRATEGIES, ModalityPolicy
+
+app = typer.Typer(
+    help="Reference-trace datasets: expert demonstrations annotated, expanded into traces, with future images.",
+    invoke_without_command=True,
+    add_completion=False,
+)
+
+ModalityOpt = Annotated[str, typer.Option(help=f"Which steps get a visual thought: {', '.join(STRATEGIES)}.")]
+ShareOpt = Annotated[float, typer.Option(help="adaptive: target share of steps with a visual thought.")]
+ThresholdOpt = Annotated[
+    Optional[float], typer.Option(help="adaptive: a fixed tightness threshold instead of searching one for --share.")
+]
+POpt = Annotated[float, typer.Option("--p", help="random: probability that a step gets a visual thought.")]
+KOpt = Annotated[int, typer.Option("--k", help="Pad tokens per visual thought (the checkpoint's num_latent_tokens).")]
+ExpanderOpt = Annotated[str, typer.Option(help="deterministic, or llm (an OpenAI-compatible chat endpoint).")]
+LlmUrlOpt = Annotated[Optional[str], typer.Option(help="llm: base URL, e.g. http://127.0.0.1:8000/v1.")]
+LlmModelOpt = Annotated[Optional[str], typer.Option(help="llm: model name.")]
+LlmKeyEnvOpt = Annotated[str, typer.Option(help="llm: environment variable holding the API key.")]
+LlmConcurrencyOpt = Annotated[int, typer.Option(help="llm: requests in flight.")]
+TokenizerOpt = Annotated[
+    Optional[Path], typer.Option(help="Folder with a tokenizer.json for token counts (default: checkpoints/tiny-random).")
+]
+
+
+def _variant_config(
+    modality: str, share: float, threshold: Optional[float], p: float, seed: int, k: int, expander: str,
+    llm_base_url: Optional[str], llm_model: Optional[str], llm_key_env: str, llm_concurrency: int,
+    tokenizer: Optional[Path],
+) -> VariantConfig:
+    if expander not in ("deterministic", "llm"):
+        raise ValueError(f"unknown expander {expander!r}; known: deterministic, llm")
+    llm = None
+    if expander == "llm":
+        if not llm_base_url or not llm_model:
+            raise ValueError("--expander llm needs --llm-base-url and --llm-model")
+        llm = LLMExpanderConfig(base_url=llm_base_url, model=llm_model, api_key_env=llm_key_env,
+                                concurrency=llm_concurrency)
+    policy = ModalityPolicy(strategy=modality, share=share, threshold=threshold, p=p, seed=seed)  # type: ignore[arg-type]
+    return VariantConfig(modality=policy, k=k, expander=expander, llm=llm, tokenizer=tokenizer)  # type: ignore[arg-type]
+
+
+def _summary(stats: dict) -> str:
+    keys = ("n_examples", "n_demonstrations", "visual_thought_share", "modality", "skipped_instances")
+    return json.dumps({k: stats[k] for k in keys if k in stats})
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+@app.callback()
+def datagen(
+    ctx: typer.Context,
+    suite: Annotated[Optional[str], typer.Option(help="Suite split, e.g. containment/train.")] = None,
+    n: Annotated[int, typer.Option(help="Examples to generate.")] = 2000,
+    seed: Annotated[int, typer.Option(help="Seed of the suite's instances and of the trace wording.")] = 0,
+    workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
+    out: Annotated[Optional[Path], typer.Option(help="Dataset folder (resumed when it exists).")] = None,
+    image_size: Annotated[int, typer.Option(help="Square image side in pixels.")] = 448,
+    mid_episode: Annotated[bool, typer.Option(help="Also make examples from every intermediate state.")] = True,
+    modality: ModalityOpt = "adaptive",
+    share: ShareOpt = 0.75,
+    threshold: ThresholdOpt = None,
+    p: POpt = 0.75,
+    k: KOpt = 16,
+    expander: ExpanderOpt = "deterministic",
+    llm_base_url: LlmUrlOpt = None,
+    llm_model: LlmModelOpt = None,
+    llm_key_env: LlmKeyEnvOpt = "APIVOT_EXPANDER_API_KEY",
+    llm_concurrency: LlmConcurrencyOpt = 4,
+    tokenizer: TokenizerOpt = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Generate a dataset folder from a suite's expert demonstrations (resumable, deterministic by seed)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from .generate import GenerationConfig, generate
+
+    if suite is None or out is None:
+        _fail("datagen needs --suite and --out (or a subcommand: variant)")
+    try:
+        config = GenerationConfig(suite=suite, n=n, seed=seed, workers=workers, image_size=image_size,
+                                  mid_episode=mid_episode)
+        variant = _variant_config(modality, share, threshold, p, seed, k, expander, llm_base_url, llm_model,
+                                  llm_key_env, llm_concurrency, tokenizer)
+        stats = generate(config, out, variant, progress=progress)
+    except (DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(_summary(stats))
+
+
+@app.command()
+def variant(
+    src: Annotated[Path, typer.Option(help="A generated dataset folder.")],
+    out: Annotated[Path, typer.Option(help="Where to write the variant (may be --src itself).")],
+    n: Annotated[Optional[int], typer.Option(help="Examples (default: the source's n).")] = None,
+    modality: ModalityOpt = "adaptive",
+    share: ShareOpt = 0.75,
+    threshold: ThresholdOpt = None,
+    p: POpt = 0.75,
+    seed: Annotated[Optional[int], typer.Option(help="random: seed of the draws (default: the source's seed).")] = None,
+    k: KOpt = 16,
+    expander: ExpanderOpt = "deterministic",
+    llm_base_url: LlmUrlOpt = None,
+    llm_model: LlmModelOpt = None,
+    llm_key_env: LlmKeyEnvOpt = "APIVOT_EXPANDER_API_KEY",
+    llm_concurrency: LlmConcurrencyOpt = 4,
+    tokenizer: TokenizerOpt = None,
+) -> None:
+    """Write another modality variant of a generated dataset without simulating again (images are linked)."""
+    from .dataset import read_settings
+
+    try:
+        draws_seed = read_settings(src)["seed"] if seed is None else seed
+        config = _variant_config(modality, share, threshold, p, draws_seed, k, expander, llm_base_url, llm_model,
+                                 llm_key_env, llm_concurrency, tokenizer)
+        stats = write_variant(src, out, config, n=n)
+    except (DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(_summary(stats))
