@@ -173,3 +173,22 @@ def test_report_on_real_run_folders(random_run, tmp_path):
     assert len(rows) == 2 and "1.000 [" in rows[1] and "(n=2)" in rows[1] and "(n=3)" in rows[0]
     assert (tmp_path / "report" / "success_by_occupancy.png").stat().st_size > 0
     assert (tmp_path / "report" / "success_vs_tokens.png").stat().st_size > 0
+
+
+def test_eval_of_a_tiny_qwen3_vl_planner_logs_its_token_usage(tiny_checkpoint, tmp_path):
+    out = tmp_path / "tiny"
+    with BackgroundServer(ServerConfig(checkpoints=[CheckpointSpec.parse(str(tiny_checkpoint))])) as srv:
+        summary = run_eval(EvalConfig(
+            suite="containment/id", episodes=1, out=out, workers=1, progress=False,
+            planner=PlannerConfig(endpoint=srv.url, mode="always", max_new_tokens=32, ready_timeout_s=120),
+            limits=EpisodeLimits(max_steps=2),
+        ))
+    manifest = read_manifest(out)
+    assert manifest.label.endswith("(always)") and manifest.config["planner_identity"]["planner_kind"] == "model"
+    steps = read_steps(out)
+    assert len(steps) == 2 and all(0 < s.usage.completion_tokens <= 32 for s in steps)
+    assert all(s.usage.prompt_tokens > 0 and s.timing["decode_ms"] > 0 for s in steps)
+    assert summary["mean_completion_tokens"] == pytest.approx(sum(s.usage.completion_tokens for s in steps) / 2)
+    for s in steps:  # an untrained model: whatever it wrote is logged, and a step without an action is a failure
+        assert (s.executed_action is None) == (not s.returned_actions)
+        assert s.failure is not None or s.result.ok
