@@ -2,8 +2,9 @@
 
 Conventions (shared by rendering, lifting and projection, so they cannot drift apart):
 - pixel (col, row) has its centre at integer coordinates; ``cx = (W - 1) / 2``, ``cy = (H - 1) / 2``;
-- normalised image coordinates: ``u = 1000 * col / (W - 1)``, ``v = 1000 * row / (H - 1)`` (0-1000, as the
-  contract's object points and place coordinates);
+- normalised image coordinates run from the image's left/top edge (0) to its right/bottom edge (1000):
+  ``u = 1000 * (col + 0.5) / W``, ``v = 1000 * (row + 0.5) / H`` -- the contract's object points and place
+  coordinates. A given (u, v) is the same camera ray at every image size;
 - camera frame (OpenCV): x right, y down, z forward; ``world_from_camera`` maps it to the world;
 - depth images hold metres along the optical axis (z in the camera frame), converted from the z-buffer as
   ``far * near / (far - (far - near) * d)``.
@@ -58,7 +59,7 @@ class Camera:
         return (self.far * self.near / (self.far - (self.far - self.near) * z)).astype(np.float32)
 
     def pixel_from_uv(self, u: float, v: float) -> tuple[float, float]:
-        return u / 1000.0 * (self.width - 1), v / 1000.0 * (self.height - 1)
+        return u / 1000.0 * self.width - 0.5, v / 1000.0 * self.height - 0.5
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """World points (N, 3) -> (N, 2) normalised (u, v), unclipped; points behind the camera give nan."""
@@ -68,7 +69,7 @@ class Camera:
         with np.errstate(divide="ignore", invalid="ignore"):
             col = k[0, 0] * cam[:, 0] / cam[:, 2] + k[0, 2]
             row = k[1, 1] * cam[:, 1] / cam[:, 2] + k[1, 2]
-        uv = np.c_[col / (self.width - 1) * 1000.0, row / (self.height - 1) * 1000.0]
+        uv = np.c_[(col + 0.5) / self.width * 1000.0, (row + 0.5) / self.height * 1000.0]
         uv[cam[:, 2] <= 0] = np.nan
         return uv
 

@@ -73,6 +73,12 @@ class ExpertPlanner:
                 solution = self._plan_assignment(env, assignment)
             if solution is not None and (best is None or len(solution.actions) < len(best.actions)):
                 best = solution
+        if best is None and any(h is not None for h in env.hands):
+            with env.snapshot():  # put everything down first, then plan from there
+                put_down = self._clear(env, [h for h in env.hands if h is not None])
+                if put_down is not None:
+                    rest = self.search(env)
+                    best = Solution(put_down + rest.actions, rest.n_prerequisites, 0.0, None, rest.assignment)
         if best is None:
             raise NoPlanFound(f"no plan for: {env.goal.sentence()}")
         return best
@@ -81,9 +87,6 @@ class ExpertPlanner:
         g = env.goal
         actions: list[Action] = []
         prerequisites = 0
-        held = [h for h in env.hands if h is not None]
-        if held:  # a plan starts with free hands: put down what is held where it belongs or on the counter
-            return None
         stages: list[dict[str, list[str]]] = []
         if g.family == "containment":
             stages.append({g.region: [o for o in g.objects if not env.inside(o, g.region)]})
@@ -99,7 +102,15 @@ class ExpertPlanner:
         to_move = {o for st in stages for objs in st.values() for o in objs}
         fridges = {r for st in stages for r in st if env.spec(r).door is not None and st[r]}
         fridges |= {f for o in to_move if (f := env.shut_in(o)) is not None}
-        for fridge in sorted(fridges):
+        closed = [f for f in sorted(fridges) if not env.door_open(f)]
+        for held in [h for h in env.hands if h is not None]:
+            # A held object that is not going anywhere, or a full hand that a door needs, goes onto the counter.
+            if held not in to_move or (closed and all(h is not None for h in env.hands)):
+                step = self._clear(env, [held])
+                if step is None:
+                    return None
+                actions += step
+        for fridge in closed:
             if not env.door_open(fridge):
                 a = Action(op="open", object=fridge)
                 if not env.step(a).ok:
@@ -161,7 +172,8 @@ class ExpertPlanner:
     def _place_all(self, env: KitchenEnv, region: geometry.Region, spots: dict[str, tuple[float, float]]
                    ) -> Optional[list[Action]]:
         eye = env.camera.eye
-        order = sorted(spots, key=lambda o: -math.dist(eye[:2], spots[o]))
+        held = set(env.hands)
+        order = sorted(spots, key=lambda o: (o not in held, -math.dist(eye[:2], spots[o])))
         actions: list[Action] = []
         for o in order:
             step = self._move(env, o, region.name, spots[o], region.floor_z)
@@ -172,9 +184,10 @@ class ExpertPlanner:
 
     def _move(self, env: KitchenEnv, obj: str, target: str, spot: tuple[float, float], floor_z: float
               ) -> Optional[list[Action]]:
-        """pick + place with (u, v) the projection of the spot on the target's floor; checked where it lands."""
-        pick = Action(op="pick", object=obj)
-        if not env.step(pick).ok:
+        """pick (unless held) + place with (u, v) the projection of the spot on the target's floor; checked where
+        it lands."""
+        picks = [] if obj in env.hands else [Action(op="pick", object=obj)]
+        if picks and not env.step(picks[0]).ok:
             return None
         u, v = env.project((spot[0], spot[1], floor_z))
         if not (0 <= u <= 1000 and 0 <= v <= 1000):
@@ -185,7 +198,7 @@ class ExpertPlanner:
         centre = env.footprint(obj).center
         if math.dist(centre, spot) > SPOT_TOLERANCE:
             return None
-        return [pick, place]
+        return picks + [place]
 
 
 def _assignments(env: KitchenEnv) -> list[dict[str, str]]:

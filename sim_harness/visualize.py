@@ -15,7 +15,7 @@ def labelled(obs: Observation, scale: int = 2) -> Image.Image:
     font = ImageFont.load_default(size=10 * scale)
     w, h = image.size
     for obj in obs.objects:
-        x, y = obj.point[0] / 1000 * (w - 1), obj.point[1] / 1000 * (h - 1)
+        x, y = obj.point[0] / 1000 * w, obj.point[1] / 1000 * h
         r = 2 * scale
         draw.ellipse((x - r, y - r, x + r, y + r), fill=(255, 255, 0), outline=(0, 0, 0))
         left, top, right, bottom = draw.textbbox((x + 3 * scale, y - 6 * scale), obj.name, font=font)

@@ -1,0 +1,65 @@
+"""Suites: determinism, counts, disjoint splits, serialisation (instances drawn through the real expert)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from planner.task_language import category, parse_goal
+from sim_harness.env import KitchenEnv
+from sim_harness.suites import SUITES, SuiteError, TaskInstance, make_instance
+
+
+def test_same_suite_index_seed_gives_the_same_instance_and_image_bytes():
+    a, b = make_instance("sorting/id", 3, 0), make_instance("sorting/id", 3, 0)
+    assert a.to_dict() == b.to_dict()
+    with KitchenEnv(a) as env_a, KitchenEnv(b) as env_b:
+        obs_a, obs_b = env_a.observe(), env_b.observe()
+        assert obs_a.png() == obs_b.png()
+        assert obs_a.depth.tobytes() == obs_b.depth.tobytes()
+        assert obs_a.objects == obs_b.objects and obs_a.constraints == obs_b.constraints
+    assert make_instance("sorting/id", 4, 0).to_dict() != a.to_dict()
+    assert make_instance("sorting/id", 3, 1).to_dict() != a.to_dict()
+
+
+def test_splits_draw_from_different_seeds():
+    train, held_out = make_instance("containment/train", 0, 0), make_instance("containment/id", 0, 0)
+    assert train.scene_seed != held_out.scene_seed
+    assert train.scene.to_dict() != held_out.scene.to_dict()
+
+
+@pytest.mark.parametrize("suite", sorted(SUITES))
+def test_instances_follow_their_suite(suite):
+    cfg = SUITES[suite]
+    for index in range(2):
+        inst = make_instance(suite, index, 0)
+        lo, hi = cfg.n_objects
+        assert lo <= len(inst.goal.objects) <= hi
+        assert parse_goal(inst.goal.sentence()) == inst.goal
+        assert inst.reference_plan and inst.occupancy_ratio > 0
+        if cfg.family == "containment":
+            assert inst.sorting_regime is None
+            assert all(category(o) == "bowl" for o in inst.goal.objects)
+        else:
+            assert inst.sorting_regime in ("both_valid", "one_valid")
+            assert len({category(o) for o in inst.goal.objects}) == 2
+        if cfg.complex:
+            assert inst.n_prerequisites >= 2
+        names = inst.scene.names
+        assert "counter_1" in names and len(set(names)) == len(names)
+
+
+def test_instances_round_trip_through_json():
+    inst = make_instance("storing_leftovers/id", 1, 0)
+    again = TaskInstance.from_dict(json.loads(json.dumps(inst.to_dict())))
+    assert again == inst
+    with KitchenEnv(inst, image_size=96) as a, KitchenEnv(again, image_size=96) as b:
+        assert a.observe().png() == b.observe().png()
+
+
+def test_bad_suites_are_named():
+    with pytest.raises(SuiteError, match="unknown suite 'containment/ood'"):
+        make_instance("containment/ood", 0, 0)
+    with pytest.raises(SuiteError, match="index and seed must be >= 0"):
+        make_instance("containment/id", -1, 0)
