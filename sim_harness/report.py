@@ -270,7 +270,8 @@ def tally_constraint_types(runs: Sequence[Run]) -> dict[str, StepTally]:
 def plot_visual_thoughts_by_constraint(tallies: dict[str, StepTally], path: Path) -> None:
     plt = _pyplot()
 
-    kinds = list(CONSTRAINT_TYPES) + ([UNCLASSIFIED] if any(t.steps.get(UNCLASSIFIED) for t in tallies.values()) else [])
+    unclassified = any(t.steps.get(UNCLASSIFIED) for t in tallies.values())
+    kinds = list(CONSTRAINT_TYPES) + ([UNCLASSIFIED] if unclassified else [])
     fig, axes = plt.subplots(1, len(tallies), figsize=(4.8 * len(tallies), 4.2), squeeze=False, sharey=True)
     x = np.arange(len(kinds))
     for ax, (label, tally) in zip(axes[0], tallies.items()):

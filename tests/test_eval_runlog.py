@@ -7,7 +7,9 @@ import json
 import pytest
 
 from sim_harness.evaluation.records import EpisodeRecord, Manifest, StepRecord
-from sim_harness.evaluation.runlog import EPISODES, MANIFEST, STEPS, RunFolder, RunFolderError, read_episodes, read_steps
+from sim_harness.evaluation.runlog import (
+    EPISODES, MANIFEST, STEPS, RunFolder, RunFolderError, read_episodes, read_steps,
+)
 
 KEYS = ("suite", "seed")
 
@@ -24,7 +26,8 @@ def episode(index, success=True, reason=None):
 
 
 def steps(index, n=2):
-    return [StepRecord(episode=index, episode_id=f"e{index}", step=s, executed_action=f"pick(bowl_{s})") for s in range(n)]
+    return [StepRecord(episode=index, episode_id=f"e{index}", step=s, executed_action=f"pick(bowl_{s})")
+            for s in range(n)]
 
 
 def test_resume_drops_torn_and_unfinished_records_and_keeps_finished_ones(tmp_path):

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
+from typing import Annotated, List, Optional
 
 import typer
 
@@ -15,7 +15,7 @@ from .planners import PlannerConfig, PlannerConfigError, planner_kinds
 from .runlog import RunFolderError
 from .runner import EvalConfig, EvalError, run_eval
 
-_PLANNER_DEFAULTS = PlannerConfig()
+DEFAULTS = PlannerConfig()
 _LIMIT_DEFAULTS = EpisodeLimits()
 
 
@@ -61,32 +61,45 @@ def _run(config: EvalConfig) -> None:
     typer.echo(f"wrote {config.out}/summary.json")
 
 
+# Options shared by `eval` and `expert`.
+SuiteOpt = Annotated[str, typer.Option(help="Suite to run, e.g. containment/id.")]
+OutOpt = Annotated[Path, typer.Option(help="Run folder (manifest.json, steps.jsonl, episodes.jsonl, summary.json).")]
+EpisodesOpt = Annotated[int, typer.Option(help="Episodes: indices 0..N-1 of the suite.")]
+SeedOpt = Annotated[int, typer.Option(help="Run seed; instance i is make_instance(suite, i, seed).")]
+WorkersOpt = Annotated[int, typer.Option(help="Worker processes, each with its own PyBullet env.")]
+ResumeOpt = Annotated[bool, typer.Option(help="Continue a run folder, skipping its finished episodes.")]
+LabelOpt = Annotated[Optional[str], typer.Option(help="Row name in reports (default: the planner's name [and mode]).")]
+MaxStepsOpt = Annotated[Optional[int], typer.Option(help="Step limit per episode (default: 2 x expert plan + 4).")]
+TimeoutOpt = Annotated[float, typer.Option(help="Wall-time limit per episode, in seconds.")]
+ImageSizeOpt = Annotated[int, typer.Option(help="Observation image side in pixels.")]
+ProgressOpt = Annotated[bool, typer.Option(help="Show the live progress bar.")]
+
+
 @app.command("eval")
 def eval_command(
-    suite: str = typer.Option(..., help="Suite to run, e.g. containment/id."),
-    out: Path = typer.Option(..., help="Run folder (manifest.json, steps.jsonl, episodes.jsonl, summary.json)."),
-    endpoint: Optional[str] = typer.Option(None, help="Base URL of a /plan server, e.g. http://127.0.0.1:8000."),
-    planner: Optional[str] = typer.Option(None, help="Hosted planner name (see GET /planners); default: the server's."),
-    api_key: Optional[str] = typer.Option(None, envvar="APIVOT_API_KEY", help="Bearer key of the server."),
-    mode: str = typer.Option(_PLANNER_DEFAULTS.mode, help="Visual-thought mode: adaptive | always | never."),
-    harness_planner: str = typer.Option(
-        "endpoint", help="Harness-side planner: 'endpoint' (a /plan server), 'expert', or a registered baseline."
-    ),
-    option: List[str] = typer.Option([], help="KEY=VALUE setting for a harness-side planner; repeatable."),
-    episodes: int = typer.Option(100, help="Episodes: indices 0..N-1 of the suite."),
-    seed: int = typer.Option(0, help="Run seed; instance i is make_instance(suite, i, seed)."),
-    workers: int = typer.Option(2, help="Worker processes, each with its own PyBullet env."),
-    resume: bool = typer.Option(False, help="Continue a run folder, skipping its finished episodes."),
-    label: Optional[str] = typer.Option(None, help="Row name in reports (default: planner name and mode)."),
-    max_steps: Optional[int] = typer.Option(None, help="Step limit per episode (default: 2 x expert plan + 4)."),
-    episode_timeout_s: float = typer.Option(_LIMIT_DEFAULTS.episode_timeout_s, help="Wall-time limit per episode."),
-    image_size: int = typer.Option(_LIMIT_DEFAULTS.image_size, help="Observation image side in pixels."),
-    max_new_tokens: int = typer.Option(_PLANNER_DEFAULTS.max_new_tokens, help="Generation limit per call."),
-    temperature: float = typer.Option(_PLANNER_DEFAULTS.temperature, help="Sampling temperature (0: greedy)."),
-    request_timeout_s: float = typer.Option(_PLANNER_DEFAULTS.request_timeout_s, help="HTTP timeout per call."),
-    retries: int = typer.Option(_PLANNER_DEFAULTS.retries, help="Retries of a call on server errors (backoff)."),
-    ready_timeout_s: float = typer.Option(_PLANNER_DEFAULTS.ready_timeout_s, help="Wait for a loading server."),
-    progress: bool = typer.Option(True, help="Show the live progress bar."),
+    suite: SuiteOpt,
+    out: OutOpt,
+    endpoint: Annotated[Optional[str], typer.Option(help="Base URL of a /plan server: http://127.0.0.1:8000")] = None,
+    planner: Annotated[Optional[str], typer.Option(help="Hosted planner name; default: the server's.")] = None,
+    api_key: Annotated[Optional[str], typer.Option(envvar="APIVOT_API_KEY", help="Bearer key of the server.")] = None,
+    mode: Annotated[str, typer.Option(help="Visual-thought mode: adaptive | always | never.")] = DEFAULTS.mode,
+    harness_planner: Annotated[str, typer.Option(
+        help="Harness-side planner: 'endpoint' (a /plan server), 'expert', or a registered baseline.")] = "endpoint",
+    option: Annotated[List[str], typer.Option(help="KEY=VALUE setting for a harness-side planner; repeatable.")] = [],
+    episodes: EpisodesOpt = 100,
+    seed: SeedOpt = 0,
+    workers: WorkersOpt = 2,
+    resume: ResumeOpt = False,
+    label: LabelOpt = None,
+    max_steps: MaxStepsOpt = None,
+    episode_timeout_s: TimeoutOpt = _LIMIT_DEFAULTS.episode_timeout_s,
+    image_size: ImageSizeOpt = _LIMIT_DEFAULTS.image_size,
+    max_new_tokens: Annotated[int, typer.Option(help="Generation limit per call.")] = DEFAULTS.max_new_tokens,
+    temperature: Annotated[float, typer.Option(help="Sampling temperature (0: greedy).")] = DEFAULTS.temperature,
+    request_timeout_s: Annotated[float, typer.Option(help="HTTP timeout per call.")] = DEFAULTS.request_timeout_s,
+    retries: Annotated[int, typer.Option(help="Retries of a call on server errors, with backoff.")] = DEFAULTS.retries,
+    ready_timeout_s: Annotated[float, typer.Option(help="Wait for a loading server.")] = DEFAULTS.ready_timeout_s,
+    progress: ProgressOpt = True,
 ) -> None:
     """Closed-loop evaluation of a planner on a suite (receding horizon: execute the first action, re-observe)."""
     if mode not in ("adaptive", "always", "never"):
@@ -97,37 +110,30 @@ def eval_command(
             param_hint="--harness-planner",
         )
     _run(EvalConfig(
-        suite=suite,
-        episodes=episodes,
-        out=out,
-        seed=seed,
-        workers=workers,
-        resume=resume,
-        harness_planner=harness_planner,
+        suite=suite, episodes=episodes, out=out, seed=seed, workers=workers, resume=resume,
+        harness_planner=harness_planner, label=label, progress=progress,
         planner=PlannerConfig(
             endpoint=endpoint, planner=planner, api_key=api_key, mode=mode, max_new_tokens=max_new_tokens,
             temperature=temperature, request_timeout_s=request_timeout_s, retries=retries,
             ready_timeout_s=ready_timeout_s, options=_parse_options(option),
         ),
         limits=EpisodeLimits(max_steps=max_steps, episode_timeout_s=episode_timeout_s, image_size=image_size),
-        label=label,
-        progress=progress,
     ))
 
 
 @app.command("expert")
 def expert_command(
-    suite: str = typer.Option(..., help="Suite to run, e.g. containment/id."),
-    out: Path = typer.Option(..., help="Run folder."),
-    episodes: int = typer.Option(100, help="Episodes: indices 0..N-1 of the suite."),
-    seed: int = typer.Option(0, help="Run seed."),
-    workers: int = typer.Option(2, help="Worker processes."),
-    resume: bool = typer.Option(False, help="Continue a run folder, skipping its finished episodes."),
-    label: Optional[str] = typer.Option(None, help="Row name in reports (default: expert)."),
-    max_steps: Optional[int] = typer.Option(None, help="Step limit per episode (default: 2 x expert plan + 4)."),
-    episode_timeout_s: float = typer.Option(_LIMIT_DEFAULTS.episode_timeout_s, help="Wall-time limit per episode."),
-    image_size: int = typer.Option(_LIMIT_DEFAULTS.image_size, help="Observation image side in pixels."),
-    progress: bool = typer.Option(True, help="Show the live progress bar."),
+    suite: SuiteOpt,
+    out: OutOpt,
+    episodes: EpisodesOpt = 100,
+    seed: SeedOpt = 0,
+    workers: WorkersOpt = 2,
+    resume: ResumeOpt = False,
+    label: LabelOpt = None,
+    max_steps: MaxStepsOpt = None,
+    episode_timeout_s: TimeoutOpt = _LIMIT_DEFAULTS.episode_timeout_s,
+    image_size: ImageSizeOpt = _LIMIT_DEFAULTS.image_size,
+    progress: ProgressOpt = True,
 ) -> None:
     """The privileged expert through the same closed loop, writing the same files as `eval`."""
     _run(EvalConfig(

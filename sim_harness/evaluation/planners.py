@@ -185,9 +185,10 @@ class ExpertEpisodePlanner(EpisodePlanner):
     the rest of that plan; when an action fails or the plan runs out early, it plans again from the current state."""
 
     def __init__(self) -> None:
-        from sim_harness.expert import ExpertPlanner
+        from sim_harness.expert import ExpertPlanner, NoPlanFound
 
         self._expert = ExpertPlanner()
+        self._no_plan = NoPlanFound
         self._remaining: list = []
 
     @classmethod
@@ -198,14 +199,14 @@ class ExpertEpisodePlanner(EpisodePlanner):
         return {"planner": "expert", "privileged": True}
 
     def start_episode(self, episode: Episode) -> None:
-        self._remaining = list(episode.reference_plan)  # already planned from this very state by the loop
+        self._remaining = list(episode.reference_plan)  # the expert's plan from this very state
 
     def plan(self, observation: Any, episode: Episode, step: int) -> PlannerReply:
         started = time.perf_counter()
         if not self._remaining:
             try:
                 self._remaining = list(self._expert.plan(episode.env))
-            except Exception as exc:  # the expert's own failure is this step's failure, not the run's
+            except self._no_plan as exc:  # after a failed action the state may have no plan: a failed step
                 return PlannerReply(response=None, error=f"expert found no plan: {exc}")
         return PlannerReply(response=local_response("expert", list(self._remaining), started=started))
 
@@ -293,7 +294,8 @@ class EndpointPlanner(EpisodePlanner):
                 step=step,
             )
         except ValueError as exc:  # the observation does not make a valid request (no visible object, say)
-            return PlannerReply(response=None, request_id=request_id, error=f"observation is not a valid request: {exc}")
+            error = f"observation is not a valid request: {exc}"
+            return PlannerReply(response=None, request_id=request_id, error=error)
         server_errors = 0
         while True:
             try:

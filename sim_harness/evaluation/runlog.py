@@ -131,7 +131,9 @@ class RunFolder:
         has_manifest = (self.path / MANIFEST).exists()
         has_logs = any((self.path / name).exists() for name in (STEPS, EPISODES))
         if not resume and (has_manifest or has_logs):
-            raise RunFolderError(f"{self.path} already holds a run; pass --resume to continue it or choose another --out")
+            raise RunFolderError(
+                f"{self.path} already holds a run; pass --resume to continue it or choose another --out"
+            )
         finished: dict[int, EpisodeRecord] = {}
         if resume and has_manifest:
             old = read_manifest(self.path)

@@ -42,6 +42,10 @@ def _mean(values: Iterable[float]) -> Optional[float]:
     return fmean(values) if values else None
 
 
+def _count(values: Iterable[str]) -> dict[str, int]:
+    return dict(sorted(Counter(values).items()))
+
+
 def visual_thought_rate(episodes: Sequence[EpisodeRecord]) -> Optional[float]:
     """Share of reasoning-trace steps (over all planner calls) that carry a visual thought; None without traces."""
     steps = sum(e.trace_steps for e in episodes)
@@ -71,7 +75,7 @@ def summarize(episodes: Sequence[EpisodeRecord]) -> dict:
         "failed_steps": sum(e.failed_steps for e in episodes),
         "invalid_responses": sum(e.invalid_responses for e in episodes),
         "server_errors": sum(e.server_errors for e in episodes),
-        "failure_reasons": dict(sorted(Counter(e.failure_reason or "unknown" for e in episodes if not e.success).items())),
+        "failure_reasons": _count(e.failure_reason or "unknown" for e in episodes if not e.success),
         "mean_planner_ms_per_call": sum(e.planner_ms for e in episodes) / calls if calls else None,
         "mean_episode_wall_s": _mean(e.wall_s for e in episodes),
     }
