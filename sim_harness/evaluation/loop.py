@@ -57,9 +57,9 @@ def run_episode(
     from sim_harness.env import KitchenEnv
     from sim_harness.suites import make_instance
 
-    started = time.monotonic()
     instance = make_instance(suite, index, seed)
     env = KitchenEnv(instance, image_size=limits.image_size)
+    started = time.monotonic()  # the episode's clock: drawing the instance is not the planner's time
     try:
         reference = reference_plan(instance, env)
         reference_length = len(reference)
