@@ -1,0 +1,409 @@
+"""The manual decode loop: prefill with the image, then one forward per token or per visual thought.
+
+A visual thought is ``<|vt_start|> <|vt_pad|> x K <|vt_end|>``. Its pads have fixed input embeddings, so once the
+model samples ``<|vt_start|>`` the whole span is known and is fed as ONE chunk in one forward. The last-layer
+(post-norm) hidden states at the K pads are the latent visual state H (K x d); their keys and values stay in the
+KV cache, so every later token attends to them. The logits at ``<|vt_end|>`` give the next text token.
+
+Positions: the prompt's M-RoPE positions come from ``get_rope_index`` (image tokens get 3-D grid positions); every
+generated token, visual-thought tokens included, is text: position ``t + rope_delta`` on all three axes, where
+``rope_delta`` = (max prompt position + 1) - prompt length. Explicit positions keep the loop independent of the
+attention-mask path of ``Qwen3VLModel``, and the delta is kept per request rather than on the shared model (the
+model's own ``rope_deltas`` attribute would race between concurrent requests).
+
+Modes (per request): ``adaptive`` — the model decides; ``always`` — each ``Step k:`` carries exactly one visual
+thought (the runtime inserts it before the step ends if the model did not, rewinding the cache over the next
+step's marker when needed; a second one is masked); ``never`` — ``<|vt_start|>`` is masked. The ``text`` prompt
+style masks the visual-thought and think tokens. ``max_reasoning_tokens`` bounds the reasoning section: when it is
+spent the runtime closes it (``</think><answer>\\n``, or ``\\nAnswer:\\n`` for the text style) and the model writes
+the answer. ``max_new_tokens`` bounds everything (finish_reason ``length``).
+
+Shapes: L = prompt length, n = tokens in one chunk, d = hidden size, V = vocabulary rows.
+"""
+
+from __future__ import annotations
+
+import bisect
+import secrets
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+from typing import Sequence
+
+import torch
+from PIL import Image
+from tokenizers.decoders import DecodeStream
+from transformers import DynamicCache
+
+from .grammar import ANSWER_CLOSE, ANSWER_OPEN, THINK_CLOSE, THINK_OPEN, PromptStyle, split_output
+from .grammar import _STEP_MARK as STEP_MARK  # the grammar's own step marker, so runtime and parser agree
+from .interface import check_deadline
+from .modeling import ModelLoadError, PlannerModel, single_token_id
+
+Mode = str  # "adaptive" | "always" | "never"
+
+
+@dataclass(frozen=True)
+class DecodeSettings:
+    mode: Mode = "adaptive"
+    max_new_tokens: int = 1024
+    max_reasoning_tokens: Optional[int] = None
+    temperature: float = 0.0  # 0: greedy
+    top_p: float = 1.0
+    seed: Optional[int] = None
+    # False: never stop at an end-of-sequence token (they are masked, as generate(min_new_tokens=...) does), so
+    # exactly max_new_tokens are decoded. For benchmarks; requests always stop.
+    stop_at_eos: bool = True
+
+
+@dataclass
+class VisualThought:
+    token_index: int  # index of its <|vt_start|> among the generated tokens
+    step: Optional[int]  # the ``Step k`` it belongs to (None before the first step marker)
+    forced: bool  # inserted by the runtime (mode "always"), not sampled
+    latent_state: torch.Tensor  # H: [K, d], float32, on the cpu
+
+
+@dataclass
+class DecodeOutput:
+    text: str
+    token_ids: list[int]
+    finish_reason: str  # "stop" | "length"
+    visual_thoughts: list[VisualThought]
+    prompt_tokens: int
+    image_tokens: int
+    reasoning_tokens: int  # generated up to and including the close of the reasoning section
+    answer_tokens: int
+    seed: Optional[int]
+    prefill_ms: float
+    decode_ms: float
+    forward_ms: list[float] = field(default_factory=list)  # per forward after prefill (benchmarks read it)
+
+
+class Decoder:
+    """Decodes planner traces with a loaded ``PlannerModel``. Stateless between requests; safe to share."""
+
+    def __init__(self, bundle: PlannerModel):
+        self.bundle = bundle
+        self.model = bundle.model
+        self.language_model = bundle.model.model.language_model
+        self.lm_head = bundle.model.lm_head
+        self.tokenizer = bundle.tokenizer
+        self.k = bundle.num_latent_tokens
+        self.vt = bundle.visual_thought_ids
+        self.style: PromptStyle = bundle.prompt_style  # type: ignore[assignment]
+        if self.style == "apivot" and bundle.think_close_id is None:
+            raise ModelLoadError(f"the apivot prompt style needs {THINK_CLOSE!r} to be one token of the tokenizer")
+        encode = lambda text: self.tokenizer(text, add_special_tokens=False)["input_ids"]  # noqa: E731
+        self.space_ids = encode(" ")
+        config = bundle.model.config
+        # Never sampled: pads and ends are fed by the runtime, and a planner writes no image or video tokens.
+        blocked = {self.vt.pad, self.vt.end, config.image_token_id, config.video_token_id,
+                   config.vision_start_token_id, config.vision_end_token_id}
+        if self.style == "apivot":
+            self.close_reasoning_ids, self.open_answer_ids = [bundle.think_close_id], encode(ANSWER_OPEN + "\n")
+        else:
+            self.close_reasoning_ids, self.open_answer_ids = encode("\nAnswer:\n"), []
+            think_ids = {single_token_id(self.tokenizer, THINK_OPEN), bundle.think_close_id} - {None}
+            blocked |= think_ids | {self.vt.start}
+        self.always_blocked = frozenset(blocked)
+        self._mask_cache: dict[frozenset[int], torch.Tensor] = {}
+
+    # ------------------------------------------------------------------------------------------------------------
+    def encode_prompt(self, image: Image.Image, prompt: str):
+        """Chat-template the image + prompt as one user turn and run the processor; tensors on the model's device."""
+        messages = [{"role": "user", "content": [{"type": "image", "image": image}, {"type": "text", "text": prompt}]}]
+        batch = self.bundle.processor.apply_chat_template(
+            messages, add_generation_prompt=True, tokenize=True, return_dict=True, return_tensors="pt"
+        )
+        batch = batch.to(self.bundle.device)
+        batch["pixel_values"] = batch["pixel_values"].to(self.bundle.dtype)
+        return batch
+
+    def blocked_mask(self, blocked: frozenset[int]) -> torch.Tensor:
+        mask = self._mask_cache.get(blocked)
+        if mask is None:
+            mask = torch.tensor(sorted(blocked), dtype=torch.long, device=self.bundle.device)
+            self._mask_cache[blocked] = mask
+        return mask
+
+    @torch.inference_mode()
+    def decode(self, batch, settings: DecodeSettings, *, deadline: Optional[float] = None) -> DecodeOutput:
+        return _Run(self, batch, settings, deadline).run()
+
+
+class CachedSequence:
+    """One request's KV cache: the prompt prefilled with the image, then chunks fed through the cache.
+
+    ``logits`` [V] (float32) always holds the next-token logits after the last fed position.
+    """
+
+    def __init__(self, decoder: Decoder, batch, capacity: int):
+        model = decoder.model
+        self.decoder = decoder
+        input_ids = batch["input_ids"]  # [1, L]
+        position_ids, rope_delta = model.model.get_rope_index(
+            input_ids, batch["mm_token_type_ids"], batch["image_grid_thw"]
+        )  # [3, 1, L], [1, 1]
+        self.length = input_ids.shape[1]
+        # Positions of every token this request may generate, sliced per chunk: [3, 1, L + capacity].
+        self.positions = (torch.arange(self.length + capacity, device=input_ids.device) + rope_delta[0]).view(
+            1, 1, -1
+        ).expand(3, 1, -1)
+        self.cache = DynamicCache(config=model.config.text_config)
+        out = model.model(
+            input_ids=input_ids,
+            attention_mask=batch.get("attention_mask"),
+            pixel_values=batch["pixel_values"],
+            image_grid_thw=batch["image_grid_thw"],
+            mm_token_type_ids=batch["mm_token_type_ids"],
+            position_ids=position_ids,
+            cache=self.cache,
+            use_cache=True,
+        )
+        self.logits: Optional[torch.Tensor] = decoder.lm_head(out.last_hidden_state[0, -1]).float()  # [V]
+
+    def feed(self, ids: list[int]) -> torch.Tensor:
+        """One forward over ``ids`` (n tokens); returns their last-layer hidden states [n, d]."""
+        n = len(ids)
+        chunk = torch.tensor([ids], dtype=torch.long, device=self.positions.device)  # [1, n]
+        out = self.decoder.language_model(
+            input_ids=chunk,
+            position_ids=self.positions[:, :, self.length : self.length + n],
+            cache=self.cache,
+            use_cache=True,
+        )
+        hidden = out.last_hidden_state[0]  # [n, d]
+        self.logits = self.decoder.lm_head(hidden[-1]).float()
+        self.length += n
+        return hidden
+
+    def rewind(self, n: int) -> None:
+        """Forget the last n fed tokens (their keys and values); the next ``feed`` continues from there."""
+        if n:
+            self.cache.crop(-n)
+            self.length -= n
+            self.logits = None
+
+
+class _Run:
+    """One request's decoding: sampling, the mode policy, the reasoning budget and the step tracking."""
+
+    def __init__(self, decoder: Decoder, batch, settings: DecodeSettings, deadline: Optional[float]):
+        self.d = decoder
+        self.settings = settings
+        self.deadline = deadline
+        self.mode = settings.mode if decoder.style == "apivot" else "never"
+        self.span_len = decoder.k + 2
+        self.forced_span_len = len(decoder.space_ids) + self.span_len  # an inserted thought with its space
+        self.prompt_tokens = int(batch["input_ids"].shape[1])
+        image_id = decoder.model.config.image_token_id
+        self.image_tokens = int((batch["input_ids"] == image_id).sum())
+        self.seed = settings.seed
+        self.generator = None
+        if settings.temperature > 0:
+            if self.seed is None:
+                self.seed = secrets.randbits(63)
+            self.generator = torch.Generator(device=decoder.bundle.device).manual_seed(self.seed)
+
+        self.tokens: list[int] = []
+        self.pieces: list[str] = []  # decoded text of each token ('' while a UTF-8 character is incomplete)
+        self.ends: list[int] = []  # char offset where each token's text ends
+        self.text = ""
+        self.stream = DecodeStream(skip_special_tokens=False)
+        self.answer_start: Optional[int] = None  # token index where the answer section begins
+        self.visual_thoughts: list[VisualThought] = []
+        self.step = 0  # number of step markers seen
+        self.step_has_vt = False
+        self.scan_from = 0  # char offset after the last step marker
+        self.finish: Optional[str] = None
+        self.forward_ms: list[float] = []
+
+        started = time.perf_counter()
+        capacity = settings.max_new_tokens + self.forced_span_len + 8
+        check_deadline(deadline)
+        self.seq = CachedSequence(decoder, batch, capacity)
+        self.prefill_ms = (time.perf_counter() - started) * 1e3
+
+    # ---- state ---------------------------------------------------------------------------------------------------
+    @property
+    def in_reasoning(self) -> bool:
+        return self.answer_start is None
+
+    @property
+    def reasoning_count(self) -> int:
+        return len(self.tokens) if self.answer_start is None else self.answer_start
+
+    def _room(self) -> float:
+        """Reasoning tokens still free before the budget must be spent on closing the section."""
+        budget = self.settings.max_reasoning_tokens
+        if budget is None:
+            return float("inf")
+        return budget - self.reasoning_count - len(self.d.close_reasoning_ids)
+
+    def _fits(self, n: int) -> bool:
+        return len(self.tokens) + n <= self.settings.max_new_tokens
+
+    def _step_needs_vt(self) -> bool:
+        return self.mode == "always" and self.step > 0 and not self.step_has_vt
+
+    def _vt_allowed(self) -> bool:
+        if self.mode == "never" or not self.in_reasoning:
+            return False
+        if self.mode == "always" and not self._step_needs_vt():
+            return False
+        return self._room() >= self.span_len and self._fits(self.span_len)
+
+    # ---- feeding -------------------------------------------------------------------------------------------------
+    def _feed(self, ids: list[int]) -> torch.Tensor:
+        started = time.perf_counter()
+        hidden = self.seq.feed(ids)
+        self.forward_ms.append((time.perf_counter() - started) * 1e3)
+        backend = self.d.tokenizer.backend_tokenizer
+        for token in ids:
+            piece = self.stream.step(backend, token) or ""
+            self.tokens.append(token)
+            self.pieces.append(piece)
+            self.text += piece
+            self.ends.append(len(self.text))
+        return hidden
+
+    def _truncate(self, n_tokens: int) -> None:
+        """Drop generated tokens from index n_tokens on, in the cache and in the text."""
+        self.seq.rewind(len(self.tokens) - n_tokens)
+        del self.tokens[n_tokens:], self.pieces[n_tokens:], self.ends[n_tokens:]
+        self.text = self.text[: self.ends[-1] if self.ends else 0]
+        self.stream = DecodeStream(skip_special_tokens=False)
+
+    def _visual_thought(self, *, forced: bool, prefix: Sequence[int] = ()) -> None:
+        prefix = list(prefix)
+        if not self._fits(len(prefix) + self.span_len):
+            self.finish = "length"
+            return
+        start = len(self.tokens) + len(prefix)
+        hidden = self._feed(prefix + self.d.vt.span(self.d.k))  # [len(prefix) + K + 2, d]
+        offset = len(prefix) + 1
+        latent = hidden[offset : offset + self.d.k].float().cpu()  # H: [K, d]
+        self.visual_thoughts.append(VisualThought(start, self.step or None, forced, latent))
+        self.step_has_vt = True
+
+    def _give_step_its_visual_thought(self) -> bool:
+        """Insert the open step's visual thought (after a space, as reference traces write it, when that fits
+        the budget); False when the reasoning budget cannot hold one."""
+        room = self._room()
+        if room < self.span_len:
+            return False
+        needs_space = self.text and not self.text[-1].isspace()
+        prefix = self.d.space_ids if needs_space and room >= len(self.d.space_ids) + self.span_len else []
+        self._visual_thought(forced=True, prefix=prefix)
+        return True
+
+    def _close_reasoning(self) -> None:
+        ids = self.d.close_reasoning_ids + self.d.open_answer_ids
+        if not self._fits(len(ids)):
+            self.finish = "length"
+            return
+        boundary = len(self.tokens) + len(self.d.close_reasoning_ids)
+        self._feed(ids)
+        self.answer_start = boundary
+
+    # ---- sampling ------------------------------------------------------------------------------------------------
+    def _sample(self) -> int:
+        blocked = set(self.d.always_blocked)
+        if not self._vt_allowed():
+            blocked.add(self.d.vt.start)
+        if not self.settings.stop_at_eos:
+            blocked |= self.d.bundle.stop_ids
+        logits = self.seq.logits  # [V], fresh for this position
+        logits.index_fill_(0, self.d.blocked_mask(frozenset(blocked)), float("-inf"))
+        if self.settings.temperature <= 0:
+            return int(torch.argmax(logits))
+        probs = torch.softmax(logits / self.settings.temperature, dim=-1)
+        if self.settings.top_p < 1.0:
+            sorted_probs, order = torch.sort(probs, descending=True)
+            keep = torch.cumsum(sorted_probs, dim=-1) - sorted_probs < self.settings.top_p  # the nucleus, >= 1 token
+            probs = torch.zeros_like(probs).scatter_(0, order[keep], sorted_probs[keep])
+        return int(torch.multinomial(probs, 1, generator=self.generator))
+
+    # ---- the loop ------------------------------------------------------------------------------------------------
+    def run(self) -> DecodeOutput:
+        started = time.perf_counter()
+        while self.finish is None:
+            check_deadline(self.deadline)
+            if not self._fits(1):
+                self.finish = "length"
+            elif self.in_reasoning and self._budget_spent():
+                continue
+            else:
+                self._next_token()
+        return DecodeOutput(
+            text=self.text,
+            token_ids=list(self.tokens),
+            finish_reason=self.finish,
+            visual_thoughts=self.visual_thoughts,
+            prompt_tokens=self.prompt_tokens,
+            image_tokens=self.image_tokens,
+            reasoning_tokens=self.reasoning_count,
+            answer_tokens=len(self.tokens) - self.reasoning_count,
+            seed=self.seed,
+            prefill_ms=self.prefill_ms,
+            decode_ms=(time.perf_counter() - started) * 1e3,
+            forward_ms=self.forward_ms,
+        )
+
+    def _budget_spent(self) -> bool:
+        """Spend what is left of the reasoning budget: the step's missing visual thought, then the close."""
+        if self._step_needs_vt() and self._room() <= self.forced_span_len:
+            if self._give_step_its_visual_thought():
+                return True
+        if self._room() < 1:
+            self._close_reasoning()
+            return True
+        return False
+
+    def _next_token(self) -> None:
+        token = self._sample()
+        if token in self.d.bundle.stop_ids:
+            self.finish = "stop"
+        elif token == self.d.vt.start:
+            self._visual_thought(forced=False)
+        elif token == self.d.bundle.think_close_id and self._step_needs_vt() and self._give_step_its_visual_thought():
+            pass  # the last step was ending without its visual thought: it has one now, the model goes on
+        else:
+            self._feed([token])
+            self._after_text_token(token)
+
+    def _after_text_token(self, token: int) -> None:
+        if not self.in_reasoning:
+            answer_from = self.ends[self.answer_start - 1] if self.answer_start else 0
+            if self.d.style == "apivot" and ANSWER_CLOSE in self.text[answer_from:]:
+                self.finish = "stop"
+            return
+        if self.d.style == "apivot" and token == self.d.bundle.think_close_id:
+            self.answer_start = len(self.tokens)
+            return
+        if self.d.style == "text" and ":" in self.pieces[-1] and split_output(self.text, "text")[1] is not None:
+            self.answer_start = len(self.tokens)
+            return
+        marker = STEP_MARK.search(self.text, self.scan_from)
+        if marker is not None:
+            self._on_step_marker(marker.start(), marker.end())
+
+    def _on_step_marker(self, start: int, end: int) -> None:
+        """A ``Step k:`` marker was just completed at chars [start, end)."""
+        if self._step_needs_vt():
+            # The previous step is ending without its visual thought: take the marker back, insert it, go on.
+            self._rewind_to_char(start)
+            if not self._give_step_its_visual_thought():
+                self._close_reasoning()
+            return
+        if self.mode == "always" and self._room() < self.forced_span_len:
+            self._rewind_to_char(start)  # no budget left to give this step its visual thought: do not start it
+            self._close_reasoning()
+            return
+        self.step += 1
+        self.step_has_vt = False
+        self.scan_from = end
+
+    def _rewind_to_char(self, char: int) -> None:
+        self._truncate(bisect.bisect_right(self.ends, char))

@@ -1,0 +1,144 @@
+"""``ModelPlanner``: a Qwen3-VL checkpoint behind the ``Planner`` interface the server hosts.
+
+A request becomes the checkpoint's prompt (``planner.prompts``), chat-templated with the image as the user turn's
+first item; ``planner.decoding`` writes the trace; ``planner.grammar`` parses it into steps and validated actions.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import torch
+from PIL import Image
+
+from apivot_client.models import PRIMITIVE_OPS, PlannerInfo, PlanRequest, SceneObject, Usage
+
+from .decoding import DecodeOutput, DecodeSettings, Decoder
+from .grammar import parse_output
+from .interface import Planner, PlanResult
+from .latent import encode_latent
+from .manifest import Manifest, content_hash
+from .modeling import PlannerModel, load_planner_model
+from .prompts import build_prompt
+
+
+class ModelPlanner(Planner):
+    kind = "model"
+
+    def __init__(self, name: str, checkpoint_dir: Path, manifest: Manifest, bundle: PlannerModel):
+        self.name = name
+        self.checkpoint_dir = checkpoint_dir
+        self.manifest = manifest
+        self.bundle = bundle
+        self.decoder = Decoder(bundle)
+        self._info = PlannerInfo(
+            name=name,
+            kind=self.kind,
+            checkpoint=str(checkpoint_dir),
+            base_model=manifest.base_model,
+            adapter=manifest.adapter,
+            num_latent_tokens=manifest.num_latent_tokens,
+            prompt_style=manifest.prompt_style,
+            hash=content_hash(checkpoint_dir),
+        )
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        checkpoint_dir: str | Path,
+        manifest: Optional[Manifest] = None,
+        *,
+        name: Optional[str] = None,
+        device: Optional[str | torch.device] = None,
+        dtype: Optional[torch.dtype] = None,
+        allow_download: bool = False,
+        **_: object,
+    ) -> "ModelPlanner":
+        """Load a model checkpoint; nothing is downloaded unless ``allow_download``."""
+        checkpoint_dir = Path(checkpoint_dir)
+        manifest = manifest or Manifest.load(checkpoint_dir)
+        bundle = load_planner_model(
+            checkpoint_dir, manifest, device=device, dtype=dtype, allow_download=allow_download
+        )
+        return cls(name or manifest.name, checkpoint_dir, manifest, bundle)
+
+    def info(self) -> PlannerInfo:
+        return self._info
+
+    def warmup(self) -> None:
+        """One short plan, with one visual thought, on a blank image: touches every code path once."""
+        request = PlanRequest(
+            goal="Place bowl_1 inside minifridge_1.",
+            image="-",
+            objects=[SceneObject(name="bowl_1", point=(500, 500))],
+            max_new_tokens=self.bundle.num_latent_tokens + 8,
+        )
+        image = Image.new("RGB", (64, 64))
+        batch = self.decoder.encode_prompt(image, self.prompt(request))
+        self.decoder.decode(batch, DecodeSettings(max_new_tokens=4))
+        self.decoder.decode(batch, DecodeSettings(mode="always", max_new_tokens=request.max_new_tokens,
+                                                  max_reasoning_tokens=self.bundle.num_latent_tokens + 4))
+
+    def prompt(self, request: PlanRequest) -> str:
+        return build_prompt(
+            self.bundle.prompt_style,  # type: ignore[arg-type]
+            goal=request.goal,
+            objects=request.objects,
+            constraints=request.constraints,
+            n_arms=request.n_arms,
+            actions=request.actions,
+        )
+
+    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
+        started = time.perf_counter()
+        batch = self.decoder.encode_prompt(image, self.prompt(request))
+        preprocess_ms = (time.perf_counter() - started) * 1e3
+        out = self.decoder.decode(batch, settings_for(request), deadline=deadline)
+        return self._result(request, out, preprocess_ms)
+
+    def _result(self, request: PlanRequest, out: DecodeOutput, preprocess_ms: float) -> PlanResult:
+        parsed = parse_output(
+            out.text,
+            [o.name for o in request.objects],
+            style=self.bundle.prompt_style,  # type: ignore[arg-type]
+            allowed_ops=request.actions or PRIMITIVE_OPS,
+        )
+        span = self.bundle.num_latent_tokens + 2
+        usage = Usage(
+            prompt_tokens=out.prompt_tokens,
+            image_tokens=out.image_tokens,
+            reasoning_tokens=out.reasoning_tokens,
+            visual_thought_tokens=span * len(out.visual_thoughts),
+            visual_thoughts=len(out.visual_thoughts),
+            answer_tokens=out.answer_tokens,
+            completion_tokens=out.reasoning_tokens + out.answer_tokens,
+        )
+        latents = None
+        if request.return_latents:
+            latents = [encode_latent(vt.latent_state, step=vt.step) for vt in out.visual_thoughts]
+        return PlanResult(
+            trace=out.text,
+            steps=parsed.steps,
+            actions=parsed.actions,
+            invalid_actions=parsed.invalid_actions,
+            finish_reason=out.finish_reason,
+            usage=usage,
+            preprocess_ms=preprocess_ms,
+            prefill_ms=out.prefill_ms,
+            decode_ms=out.decode_ms,
+            seed=out.seed,
+            latents=latents,
+        )
+
+
+def settings_for(request: PlanRequest) -> DecodeSettings:
+    return DecodeSettings(
+        mode=request.mode,
+        max_new_tokens=request.max_new_tokens,
+        max_reasoning_tokens=request.max_reasoning_tokens,
+        temperature=request.temperature,
+        top_p=request.top_p,
+        seed=request.seed,
+    )
