@@ -24,6 +24,10 @@ from apivot_client.models import (
     Usage,
 )
 
+from .errors import PlanRequestError
+
+__all__ = ["DeadlineExceeded", "Planner", "PlanRequestError", "PlanResult", "check_deadline"]
+
 
 class DeadlineExceeded(Exception):
     """The request's deadline passed before the planner finished; the server answers 504."""

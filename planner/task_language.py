@@ -22,12 +22,16 @@ import re
 from dataclasses import dataclass
 from typing import Literal, Sequence
 
+from .errors import PlanRequestError
+
 Family = Literal["containment", "sorting", "storing_leftovers"]
 _NAME = r"[A-Za-z][A-Za-z0-9_]*"
 
 
-class GoalParseError(ValueError):
+class GoalParseError(PlanRequestError):
     """A goal sentence that is not one of the task language's forms."""
+
+    field = "goal"
 
 
 def category(name: str) -> str:

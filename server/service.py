@@ -19,9 +19,8 @@ from typing import Callable, Optional
 import anyio
 
 from apivot_client.models import CheckpointIdentity, PlannerInfo, PlanRequest, PlanResponse, Timing
-from planner.interface import DeadlineExceeded, Planner, PlanResult, check_deadline
+from planner.interface import DeadlineExceeded, Planner, PlanRequestError, PlanResult, check_deadline
 from planner.registry import load_planner
-from planner.task_language import GoalParseError
 
 from .config import CheckpointSpec, ServerConfig
 from .errors import ApiError
@@ -160,8 +159,9 @@ class PlannerService:
             raise ApiError(
                 504, "deadline_exceeded", f"no plan within the server's timeout of {self.config.request_timeout_s:g} s"
             ) from None
-        except GoalParseError as exc:  # a symbolic planner could not read the goal sentence: the request's fault
-            raise ApiError(422, "invalid_request", f"goal: {exc}", field="goal") from None
+        except PlanRequestError as exc:  # e.g. a symbolic planner could not read the goal sentence
+            field = exc.field or "body"
+            raise ApiError(422, "invalid_request", f"{field}: {exc}", field=exc.field) from None
         result = done.result
         total_s = time.perf_counter() - arrival
         queue_s = done.started - decoded
