@@ -255,10 +255,9 @@ def _layout(rng: np.random.Generator, namer: _Namer, fridge_size: tuple[float, f
     light = (float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.8, 0.8)), 2.0)
     camera = CameraSpec(eye=eye, target=tuple(float(c) for c in target), fov_deg=fov, light_direction=light)
     wall_rgb = tuple(float(c) for c in np.clip(np.array([0.86, 0.85, 0.80]) * rng.uniform(0.9, 1.05), 0, 1)) + (1.0,)
-    scenery = (
-        Primitive("box", (3.0, 3.0, 0.01), (depth / 2, 0.0, -0.01), rgba=(0.42, 0.40, 0.38, 1.0)),
-        Primitive("box", (0.02, 3.0, 1.2), (depth + 0.03, 0.0, 1.2), rgba=wall_rgb),
-    )
+    # A backsplash behind the counter, no bigger than the view needs: TinyRenderer's cost grows with the screen
+    # area each triangle spans, so large scenery would halve the frame rate.
+    scenery = (Primitive("box", (0.01, width / 2 + 0.25, 0.45), (depth + 0.02, 0.0, height + 0.45), rgba=wall_rgb),)
     return _Layout(bench, fridge, camera, anchors, scenery)
 
 
@@ -457,10 +456,12 @@ def _sample_containment(rng: np.random.Generator, cfg: SuiteConfig) -> Optional[
 
 
 def _disk_needed(items: list[ObjectSpec]) -> float:
-    """A generous inner radius for a container to take all items (longest item across, about half the floor)."""
+    """A generous inner radius for a container to take all items: items keep the yaw they lie at, so each further
+    item pushes the others off centre by about half its width; and about 45 % of the floor can be filled."""
     longest = max(longest_extent(o) for o in items)
+    widest = max(2 * o.shapes[0].size[0] for o in items)
     area = sum(shape_area(o) for o in items)
-    return max(longest / 2 + 0.008, math.sqrt(area / (0.5 * math.pi)))
+    return max(longest / 2 + 0.01 + 0.5 * (len(items) - 1) * widest, math.sqrt(area / (0.45 * math.pi)) + 0.005)
 
 
 def _disk_impossible_below(items: list[ObjectSpec]) -> float:
@@ -472,7 +473,7 @@ def _capacities(rng: np.random.Generator, by_type: list[list[ObjectSpec]], regim
                 ) -> Optional[tuple[float, float]]:
     """Inner radii (small, large) of the two containers that put the food in the wanted capacity regime."""
     if regime == "both_valid":
-        small = max(_disk_needed(t) for t in by_type) * rng.uniform(1.03, 1.2)
+        small = max(_disk_needed(t) for t in by_type) * rng.uniform(1.08, 1.25)
         return small, small + rng.uniform(0.015, 0.04)
     big, other = sorted(by_type, key=_disk_impossible_below, reverse=True)
     lo, hi = _disk_needed(other), _disk_impossible_below(big) * 0.97
