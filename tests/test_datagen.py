@@ -120,11 +120,17 @@ def test_it_loads_with_the_datasets_json_loader(dataset):
     assert {"purpose", "constraint_type", "tightness", "modality", "future_image"} <= set(row["steps"][0])
 
 
+def stats_without_code(folder: Path) -> dict:
+    """The stats less which code wrote them (the work tree is shared and may change between two runs)."""
+    return {k: v for k, v in json.loads((folder / STATS).read_text()).items() if k != "code"}
+
+
 def test_generation_is_deterministic_whatever_the_worker_count(dataset, tmp_path):
     again = tmp_path / "again"
     generate(GenerationConfig(suite=SUITE, n=N, seed=0, workers=2), again, progress=False)
-    for name in (DEMONSTRATIONS, EXAMPLES, STATS):
+    for name in (DEMONSTRATIONS, EXAMPLES):
         assert (again / name).read_bytes() == (dataset / name).read_bytes(), name
+    assert stats_without_code(again) == stats_without_code(dataset)
     images = sorted(p.relative_to(dataset) for p in (dataset / IMAGES).rglob("*.png"))
     assert images == sorted(p.relative_to(again) for p in (again / IMAGES).rglob("*.png"))
     assert all((again / p).read_bytes() == (dataset / p).read_bytes() for p in images)
@@ -148,8 +154,9 @@ def test_an_interrupted_run_never_looks_finished_and_resumes_to_the_same_set(dat
     with open(out / DEMONSTRATIONS, "ab") as f:  # and the write in flight was torn half-way
         f.write(b'{"status": "ok", "index": 9, "sui')
     generate(GenerationConfig(suite=SUITE, n=N, seed=0, workers=1), out, progress=False)
-    for name in (DEMONSTRATIONS, EXAMPLES, STATS):
+    for name in (DEMONSTRATIONS, EXAMPLES):
         assert (out / name).read_bytes() == (dataset / name).read_bytes(), name
+    assert stats_without_code(out) == stats_without_code(dataset)
 
 
 def test_resuming_with_other_settings_is_refused(dataset, tmp_path):

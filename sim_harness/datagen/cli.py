@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .dataset import DatasetError, VariantConfig, write_variant
+from .dataset import DatasetError, VariantConfig, read_settings, write_variant
 from .llm_expand import LLMExpanderConfig
 from .modality import STRATEGIES, ModalityPolicy
 
@@ -21,40 +21,6 @@ app = typer.Typer(
     invoke_without_command=True,
     add_completion=False,
 )
-
-ModalityOpt = Annotated[str, typer.Option(help=f"Which steps get a visual thought: {', '.join(STRATEGIES)}.")]
-ShareOpt = Annotated[float, typer.Option(help="adaptive: target share of steps with a visual thought.")]
-ThresholdOpt = Annotated[
-    Optional[float], typer.Option(help="adaptive: a fixed tightness threshold instead of searching one for --share.")
-]
-POpt = Annotated[float, typer.Option("--p", help="random: probability that a step gets a visual thought.")]
-KOpt = Annotated[int, typer.Option("--k", help="Pad tokens per visual thought (the checkpoint's num_latent_tokens).")]
-ExpanderOpt = Annotated[str, typer.Option(help="deterministic, or llm (an OpenAI-compatible chat endpoint).")]
-LlmUrlOpt = Annotated[Optional[str], typer.Option(help="llm: base URL, e.g. http://127.0.0.1:8000/v1.")]
-LlmModelOpt = Annotated[Optional[str], typer.Option(help="llm: model name.")]
-LlmKeyEnvOpt = Annotated[str, typer.Option(help="llm: environment variable holding the API key.")]
-LlmConcurrencyOpt = Annotated[int, typer.Option(help="llm: requests in flight.")]
-TokenizerOpt = Annotated[
-    Optional[Path], typer.Option(help="Folder with a tokenizer.json for token counts (default: checkpoints/tiny-random).")
-]
-
-
-def _variant_config(
-    modality: str, share: float, threshold: Optional[float], p: float, seed: int, k: int, expander: str,
-    llm_base_url: Optional[str], llm_model: Optional[str], llm_key_env: str, llm_concurrency: int,
-    tokenizer: Optional[Path],
-) -> VariantConfig:
-    if expander not in ("deterministic", "llm"):
-        raise ValueError(f"unknown expander {expander!r}; known: deterministic, llm")
-    llm = None
-    if expander == "llm":
-        if not llm_base_url or not llm_model:
-            raise ValueError("--expander llm needs --llm-base-url and --llm-model")
-        llm = LLMExpanderConfig(base_url=llm_base_url, model=llm_model, api_key_env=llm_key_env,
-                                concurrency=llm_concurrency)
-    policy = ModalityPolicy(strategy=modality, share=share, threshold=threshold, p=p, seed=seed)  # type: ignore[arg-type]
-    return VariantConfig(modality=policy, k=k, expander=expander, llm=llm, tokenizer=tokenizer)  # type: ignore[arg-type]
-
 
 def _summary(stats: dict) -> str:
     keys = ("n_examples", "n_demonstrations", "visual_thought_share", "modality", "skipped_instances")
@@ -76,20 +42,10 @@ def datagen(
     out: Annotated[Optional[Path], typer.Option(help="Dataset folder (resumed when it exists).")] = None,
     image_size: Annotated[int, typer.Option(help="Square image side in pixels.")] = 448,
     mid_episode: Annotated[bool, typer.Option(help="Also make examples from every intermediate state.")] = True,
-    modality: ModalityOpt = "adaptive",
-    share: ShareOpt = 0.75,
-    threshold: ThresholdOpt = None,
-    p: POpt = 0.75,
-    k: KOpt = 16,
-    expander: ExpanderOpt = "deterministic",
-    llm_base_url: LlmUrlOpt = None,
-    llm_model: LlmModelOpt = None,
-    llm_key_env: LlmKeyEnvOpt = "APIVOT_EXPANDER_API_KEY",
-    llm_concurrency: LlmConcurrencyOpt = 4,
-    tokenizer: TokenizerOpt = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
-    """Generate a dataset folder from a suite's expert demonstrations (resumable, deterministic by seed)."""
+    """Generate a dataset folder from a suite's expert demonstrations (resumable, deterministic by seed), with its
+    adaptive variant (share 0.75, K = 16); write other variants with the `variant` command."""
     if ctx.invoked_subcommand is not None:
         return
     from .generate import GenerationConfig, generate
@@ -99,9 +55,7 @@ def datagen(
     try:
         config = GenerationConfig(suite=suite, n=n, seed=seed, workers=workers, image_size=image_size,
                                   mid_episode=mid_episode)
-        variant = _variant_config(modality, share, threshold, p, seed, k, expander, llm_base_url, llm_model,
-                                  llm_key_env, llm_concurrency, tokenizer)
-        stats = generate(config, out, variant, progress=progress)
+        stats = generate(config, out, progress=progress)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(_summary(stats))
@@ -112,26 +66,36 @@ def variant(
     src: Annotated[Path, typer.Option(help="A generated dataset folder.")],
     out: Annotated[Path, typer.Option(help="Where to write the variant (may be --src itself).")],
     n: Annotated[Optional[int], typer.Option(help="Examples (default: the source's n).")] = None,
-    modality: ModalityOpt = "adaptive",
-    share: ShareOpt = 0.75,
-    threshold: ThresholdOpt = None,
-    p: POpt = 0.75,
+    modality: Annotated[str, typer.Option(help=f"Which steps get a visual thought: {', '.join(STRATEGIES)}.")] = "adaptive",
+    share: Annotated[float, typer.Option(help="adaptive: target share of steps with a visual thought.")] = 0.75,
+    threshold: Annotated[
+        Optional[float], typer.Option(help="adaptive: a fixed tightness threshold instead of searching one for --share.")
+    ] = None,
+    p: Annotated[float, typer.Option("--p", help="random: probability that a step gets a visual thought.")] = 0.75,
     seed: Annotated[Optional[int], typer.Option(help="random: seed of the draws (default: the source's seed).")] = None,
-    k: KOpt = 16,
-    expander: ExpanderOpt = "deterministic",
-    llm_base_url: LlmUrlOpt = None,
-    llm_model: LlmModelOpt = None,
-    llm_key_env: LlmKeyEnvOpt = "APIVOT_EXPANDER_API_KEY",
-    llm_concurrency: LlmConcurrencyOpt = 4,
-    tokenizer: TokenizerOpt = None,
+    k: Annotated[int, typer.Option("--k", help="Pad tokens per visual thought (the checkpoint's num_latent_tokens).")] = 16,
+    expander: Annotated[str, typer.Option(help="deterministic, or llm (an OpenAI-compatible chat endpoint).")] = "deterministic",
+    llm_base_url: Annotated[Optional[str], typer.Option(help="llm: base URL, e.g. http://127.0.0.1:8000/v1.")] = None,
+    llm_model: Annotated[Optional[str], typer.Option(help="llm: model name.")] = None,
+    llm_key_env: Annotated[str, typer.Option(help="llm: environment variable holding the API key.")] = "APIVOT_EXPANDER_API_KEY",
+    llm_concurrency: Annotated[int, typer.Option(help="llm: requests in flight.")] = 4,
+    tokenizer: Annotated[
+        Optional[Path], typer.Option(help="Folder with a tokenizer.json for token counts (default: checkpoints/tiny-random).")
+    ] = None,
 ) -> None:
     """Write another modality variant of a generated dataset without simulating again (images are linked)."""
-    from .dataset import read_settings
-
     try:
+        if expander not in ("deterministic", "llm"):
+            raise ValueError(f"unknown expander {expander!r}; known: deterministic, llm")
+        llm = None
+        if expander == "llm":
+            if not llm_base_url or not llm_model:
+                raise ValueError("--expander llm needs --llm-base-url and --llm-model")
+            llm = LLMExpanderConfig(base_url=llm_base_url, model=llm_model, api_key_env=llm_key_env,
+                                    concurrency=llm_concurrency)
         draws_seed = read_settings(src)["seed"] if seed is None else seed
-        config = _variant_config(modality, share, threshold, p, draws_seed, k, expander, llm_base_url, llm_model,
-                                 llm_key_env, llm_concurrency, tokenizer)
+        policy = ModalityPolicy(strategy=modality, share=share, threshold=threshold, p=p, seed=draws_seed)  # type: ignore[arg-type]
+        config = VariantConfig(modality=policy, k=k, expander=expander, llm=llm, tokenizer=tokenizer)  # type: ignore[arg-type]
         stats = write_variant(src, out, config, n=n)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))

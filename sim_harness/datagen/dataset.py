@@ -16,13 +16,15 @@ from __future__ import annotations
 
 import json
 import os
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Literal, Optional
+from typing import Any, Iterable, Literal, Optional, Sequence
 
 from pydantic import TypeAdapter, ValidationError
 
 from planner.task_language import parse_goal
+from sim_harness.evaluation.runner import git_state
 
 from .examples import ExampleSlice, build_example, slices, step_views
 from .expand import Expander, TemplateExpander
@@ -168,73 +170,81 @@ def _link(out: Path, src: Path, name: str) -> None:
     target.symlink_to(os.path.relpath((src / name).resolve(), out.resolve()))
 
 
-def write_variant(src: Path, out: Path, config: VariantConfig, *, n: Optional[int] = None) -> dict[str, Any]:
-    """Write ``examples.jsonl`` and ``stats.json`` of one modality variant of the dataset in ``src`` into ``out``."""
-    src, out = Path(src), Path(out)
-    settings = read_settings(src)
-    n = settings["n"] if n is None else n
-    lines = read_demonstrations(src)
-    demos = [line for line in lines if isinstance(line, DemonstrationRecord)]
-    pieces = pieces_of(demos, n)
-    if len(pieces) < n:
-        raise DatasetError(
-            f"{src} holds {len(pieces)} examples, fewer than the {n} asked for; run the generation again to finish it"
-        )
+def choose_modalities(pieces: Sequence[ExampleSlice], policy: ModalityPolicy) -> tuple[Optional[float], list[list[bool]]]:
+    """The adaptive threshold in force (searched over the whole set unless given) and each example's labels."""
+    threshold = policy.threshold
+    if policy.strategy == "adaptive" and threshold is None:
+        steps = [s for piece in pieces for s in piece.subgoals]
+        threshold = threshold_for_share([s.tightness for s in steps if eligible(s.constraint_type)], len(steps), policy.share)
+    labels = [
+        assign(policy, p.id, [s.constraint_type for s in p.subgoals], [s.tightness for s in p.subgoals], threshold)
+        for p in pieces
+    ]
+    return threshold, labels
+
+
+def _prepare(src: Path, out: Path, settings: dict[str, Any], n: int) -> None:
+    """Make ``out`` ready for a variant: linked to ``src`` when it is another folder, and without the old variant
+    (removed before the new one is half-written)."""
     out.mkdir(parents=True, exist_ok=True)
     if src.resolve() != out.resolve():
         for name in (DEMONSTRATIONS, IMAGES):
             _link(out, src, name)
         write_atomic(out / DATAGEN_JSON, json.dumps({**settings, "n": n, "source": str(src)}, indent=2) + "\n")
-    for name in (STATS, EXAMPLES):  # the old variant is gone before the new one is half-written
+    for name in (STATS, EXAMPLES):
         (out / name).unlink(missing_ok=True)
 
+
+def write_variant(src: Path, out: Path, config: VariantConfig, *, n: Optional[int] = None) -> dict[str, Any]:
+    """Write ``examples.jsonl`` and ``stats.json`` of one modality variant of the dataset in ``src`` into ``out``."""
+    src, out = Path(src), Path(out)
+    settings = read_settings(src)
+    n = settings["n"] if n is None else n
+    if n < 1:
+        raise DatasetError(f"a variant needs at least one example, got n={n}")
+    lines = read_demonstrations(src)
+    pieces = pieces_of((line for line in lines if isinstance(line, DemonstrationRecord)), n)
+    if len(pieces) < n:
+        raise DatasetError(
+            f"{src} holds {len(pieces)} examples, fewer than the {n} asked for; run the generation again to finish it"
+        )
+    _prepare(src, out, settings, n)
+
     policy = config.modality
-    threshold = policy.threshold
-    if policy.strategy == "adaptive" and threshold is None:
-        steps = [s for piece in pieces for s in piece.subgoals]
-        threshold = threshold_for_share([s.tightness for s in steps if eligible(s.constraint_type)], len(steps), policy.share)
-    modalities = [
-        assign(policy, p.id, [s.constraint_type for s in p.subgoals], [s.tightness for s in p.subgoals], threshold)
-        for p in pieces
-    ]
+    threshold, labels = choose_modalities(pieces, policy)
     style = "text" if policy.strategy == "text" else "apivot"
     expander = _expander(config, settings["seed"], out)
     texts = expander.expand_all(
-        [(p.id, parse_goal(p.demo.goal), step_views(p, vt), style) for p, vt in zip(pieces, modalities)]
+        [(p.id, parse_goal(p.demo.goal), step_views(p, vt), style) for p, vt in zip(pieces, labels)]
     )
-    examples = [build_example(p, vt, tx, style=style, k=config.k) for p, vt, tx in zip(pieces, modalities, texts)]
+    examples = [build_example(p, vt, tx, style=style, k=config.k) for p, vt, tx in zip(pieces, labels, texts)]
     write_atomic(out / EXAMPLES, "".join(ex.model_dump_json() + "\n" for ex in examples))
 
-    skipped = [line for line in lines if isinstance(line, SkippedRecord)]
-    used = {p.demo.index for p in pieces}
-    modality_info: dict[str, Any] = {"strategy": policy.strategy}
+    modality: dict[str, Any] = {"strategy": policy.strategy}
     if policy.strategy == "adaptive":
-        modality_info.update(target_share=None if policy.threshold is not None else policy.share, threshold=threshold)
+        modality.update(target_share=None if policy.threshold is not None else policy.share, threshold=threshold)
     if policy.strategy == "random":
-        modality_info.update(p=policy.p, seed=policy.seed)
-    generation = {
-        "suite": settings["suite"],
-        "seed": settings["seed"],
-        "image_size": settings["image_size"],
-        "mid_episode": settings["mid_episode"],
-        "skipped_instances": len([s for s in skipped if s.index < max(used, default=-1)]),
-        "skip_reasons": _reasons(s for s in skipped if s.index < max(used, default=-1)),
-        "excluded_starts": sum(d.excluded_starts for d in demos if d.index in used),
-    }
+        modality.update(p=policy.p, seed=policy.seed)
     stats = dataset_stats(
         examples,
         tokens=TokenCounter(config.tokenizer),
-        modality=modality_info,
+        modality=modality,
         expander=expander.report(),
-        generation=generation,
+        generation=_generation_stats(settings, lines, pieces),
     )
+    stats["code"] = {"created_with": settings.get("created_with"), "written_with": git_state()}
     write_atomic(out / STATS, json.dumps(stats, indent=2) + "\n")
     return stats
 
 
-def _reasons(skipped: Iterable[SkippedRecord]) -> dict[str, int]:
-    counts: dict[str, int] = {}
-    for record in skipped:
-        key = record.reason.split(":")[0]
-        counts[key] = counts.get(key, 0) + 1
-    return dict(sorted(counts.items()))
+def _generation_stats(settings: dict[str, Any], lines: Sequence[DemonstrationLine], pieces: Sequence[ExampleSlice]):
+    """Settings, and what the simulation left out of the instances the set uses."""
+    last = max(p.demo.index for p in pieces)
+    skipped = [line for line in lines if isinstance(line, SkippedRecord) and line.index < last]
+    used = {p.demo.index: p.demo for p in pieces}
+    return {
+        **{k: settings[k] for k in ("suite", "seed", "image_size", "mid_episode")},
+        "skipped_instances": len(skipped),
+        "skip_reasons": dict(sorted(Counter(s.reason.split(":")[0] for s in skipped).items())),
+        "excluded_starts": sum(d.excluded_starts for d in used.values()),
+    }

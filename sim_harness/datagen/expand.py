@@ -306,15 +306,13 @@ class TemplateExpander:
             return rng.choice(_CLEAR_HELD if step.held else _CLEAR)
         if s.placement == "repositioning":
             return rng.choice(_REPOSITION_HELD if step.held else _REPOSITION)
-        if goal.family == "containment" or (goal.family == "storing_leftovers" and s.object in goal.containers):
-            bank = (_CONTAIN_HELD if step.held else _CONTAIN) if goal.family == "containment" else (
-                _STORE_HELD if step.held else _STORE
-            )
-            progress = rng.choice(_PROGRESS_SOME if left else _PROGRESS_NONE)
-            return rng.choice(bank) + progress
-        if step.held:
-            return rng.choice(_SORT_HELD)
-        return rng.choice(_SORT_ASSIGN if s.first_into_target else _SORT)
+        if goal.family == "containment":
+            bank = _CONTAIN_HELD if step.held else _CONTAIN
+        elif s.object in goal.containers:  # storing leftovers: a sorted container goes into the fridge
+            bank = _STORE_HELD if step.held else _STORE
+        else:
+            return rng.choice(_SORT_HELD if step.held else _SORT_ASSIGN if s.first_into_target else _SORT)
+        return rng.choice(bank) + rng.choice(_PROGRESS_SOME if left else _PROGRESS_NONE)
 
 
 def _connectors(j: int, n: int) -> list[str]:

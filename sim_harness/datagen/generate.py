@@ -17,6 +17,8 @@ from typing import Any, Optional
 
 from tqdm import tqdm
 
+from sim_harness.evaluation.runner import git_state
+
 from .dataset import (
     DATAGEN_JSON,
     EXAMPLES,
@@ -65,8 +67,10 @@ def _check_suite(suite: str) -> None:
 
 def _open_folder(config: GenerationConfig, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
+    created_with = None
     if (out / DATAGEN_JSON).exists():
         settings = read_settings(out)
+        created_with = settings.get("created_with")
         if "source" in settings:
             raise DatasetError(f"{out} is a variant of {settings['source']}; generate into its source or a new folder")
         differ = {k: (settings.get(k), v) for k, v in config.identity().items() if settings.get(k) != v}
@@ -75,7 +79,8 @@ def _open_folder(config: GenerationConfig, out: Path) -> None:
             raise DatasetError(f"{out} was generated with other settings ({what}); use a new folder")
     for name in (STATS, EXAMPLES):
         (out / name).unlink(missing_ok=True)
-    write_atomic(out / DATAGEN_JSON, json.dumps({**config.identity(), "n": config.n}, indent=2) + "\n")
+    settings = {**config.identity(), "n": config.n, "created_with": created_with or git_state()}
+    write_atomic(out / DATAGEN_JSON, json.dumps(settings, indent=2) + "\n")
 
 
 def _remove_orphan_images(out: Path, next_index: int) -> None:
