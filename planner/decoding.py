@@ -51,9 +51,9 @@ class DecodeSettings:
     temperature: float = 0.0  # 0: greedy
     top_p: float = 1.0
     seed: Optional[int] = None
-    # False: never stop at an end-of-sequence token (they are masked, as generate(min_new_tokens=...) does), so
-    # exactly max_new_tokens are decoded. For benchmarks; requests always stop.
-    stop_at_eos: bool = True
+    # Decode exactly max_new_tokens: end-of-sequence ids are masked (as generate(min_new_tokens=...) does) and the
+    # end of the answer does not stop. For benchmarks of an untrained model; requests always stop.
+    ignore_stops: bool = False
 
 
 @dataclass
@@ -126,6 +126,13 @@ class Decoder:
             mask = torch.tensor(sorted(blocked), dtype=torch.long, device=self.bundle.device)
             self._mask_cache[blocked] = mask
         return mask
+
+    @torch.inference_mode()
+    def warmup(self, batch) -> None:
+        """Prefill, one visual-thought chunk and one token through the cache."""
+        seq = CachedSequence(self, batch, capacity=self.k + 3)
+        seq.feed(self.vt.span(self.k))
+        seq.feed([int(torch.argmax(seq.logits))])
 
     @torch.inference_mode()
     def decode(self, batch, settings: DecodeSettings, *, deadline: Optional[float] = None) -> DecodeOutput:
@@ -312,7 +319,7 @@ class _Run:
         blocked = set(self.d.always_blocked)
         if not self._vt_allowed():
             blocked.add(self.d.vt.start)
-        if not self.settings.stop_at_eos:
+        if self.settings.ignore_stops:
             blocked |= self.d.bundle.stop_ids
         logits = self.seq.logits  # [V], fresh for this position
         logits.index_fill_(0, self.d.blocked_mask(frozenset(blocked)), float("-inf"))
@@ -376,7 +383,7 @@ class _Run:
     def _after_text_token(self, token: int) -> None:
         if not self.in_reasoning:
             answer_from = self.ends[self.answer_start - 1] if self.answer_start else 0
-            if self.d.style == "apivot" and ANSWER_CLOSE in self.text[answer_from:]:
+            if self.d.style == "apivot" and not self.settings.ignore_stops and ANSWER_CLOSE in self.text[answer_from:]:
                 self.finish = "stop"
             return
         if self.d.style == "apivot" and token == self.d.bundle.think_close_id:

@@ -54,7 +54,6 @@ class ModelPlanner(Planner):
         device: Optional[str | torch.device] = None,
         dtype: Optional[torch.dtype] = None,
         allow_download: bool = False,
-        **_: object,
     ) -> "ModelPlanner":
         """Load a model checkpoint; nothing is downloaded unless ``allow_download``."""
         checkpoint_dir = Path(checkpoint_dir)
@@ -68,18 +67,15 @@ class ModelPlanner(Planner):
         return self._info
 
     def warmup(self) -> None:
-        """One short plan, with one visual thought, on a blank image: touches every code path once."""
+        """Prefill, one visual-thought chunk, one token and a short plan, so the first request pays no first-call cost."""
         request = PlanRequest(
             goal="Place bowl_1 inside minifridge_1.",
             image="-",
-            objects=[SceneObject(name="bowl_1", point=(500, 500))],
-            max_new_tokens=self.bundle.num_latent_tokens + 8,
+            objects=[SceneObject(name="bowl_1", point=(500, 500)), SceneObject(name="minifridge_1", point=(800, 400))],
+            max_new_tokens=4,
         )
-        image = Image.new("RGB", (64, 64))
-        batch = self.decoder.encode_prompt(image, self.prompt(request))
-        self.decoder.decode(batch, DecodeSettings(max_new_tokens=4))
-        self.decoder.decode(batch, DecodeSettings(mode="always", max_new_tokens=request.max_new_tokens,
-                                                  max_reasoning_tokens=self.bundle.num_latent_tokens + 4))
+        self.decoder.warmup(self.decoder.encode_prompt(Image.new("RGB", (64, 64)), self.prompt(request)))
+        self.plan(request, Image.new("RGB", (64, 64)))
 
     def prompt(self, request: PlanRequest) -> str:
         return build_prompt(

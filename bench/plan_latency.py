@@ -1,0 +1,223 @@
+"""Plan latency on a checkpoint (default: the tiny one), side by side in one run.
+
+1. Decode speed: the runtime's loop vs transformers' ``generate()`` on the same prompt and image, greedy, the same
+   number of new tokens. The untrained model never stops by itself in a useful place, so both decode exactly N
+   tokens with end-of-sequence masked (``generate(min_new_tokens=N)`` masks it the same way) and with the same ids
+   suppressed (the runtime never samples visual-thought pads/ends or image tokens; ``suppress_tokens`` does that
+   for ``generate``). The two token sequences are checked to be identical. Per-token cost = decode time / decode
+   forwards: the runtime feeds each of its N tokens; ``generate`` runs N - 1 forwards after its prefill, timed as
+   t(N) - t(1).
+2. One visual thought (``<|vt_start|>`` + K pads + ``<|vt_end|>`` as one chunk) vs one decode step, both one
+   forward through the same warm KV cache, alternated so the context length is the same.
+3. The share of a ``POST /plan`` call spent outside the model (HTTP, JSON, base64 + PNG decode, prompt building,
+   chat template, tokenisation, image preprocessing, parsing): a real server on a free loopback port, a 448 x 448
+   PNG observation (the harness's frame size), a plan of ~300 new tokens. outside = client wall time - (prefill_ms + decode_ms).
+
+Last line: one JSON object with ``runtime_vs_generate``, ``visual_thought_vs_step``, ``outside_model_share`` and
+the figures they come from. Targets (2 CPU cores): >= 4, <= 2, <= 0.05.
+
+    python bench/plan_latency.py [--checkpoint checkpoints/tiny-random] [--tokens 200] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import io
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from apivot_client.models import SceneObject  # noqa: E402
+from planner.decoding import CachedSequence, DecodeSettings, Decoder  # noqa: E402
+from planner.modeling import load_planner_model  # noqa: E402
+from planner.prompts import build_prompt  # noqa: E402
+
+OBJECTS = [
+    {"name": "bowl_1", "point": [310, 640]},
+    {"name": "bowl_2", "point": [420, 655]},
+    {"name": "bowl_3", "point": [515, 610]},
+    {"name": "minifridge_1", "point": [760, 420]},
+    {"name": "counter_1", "point": [400, 800]},
+]
+GOAL = "Place bowl_1, bowl_2 and bowl_3 inside minifridge_1."
+CONSTRAINTS = ["minifridge_1 door is closed", "bowl_1 is on counter_1"]
+
+
+def observation(size: int = 448) -> Image.Image:
+    """A frame the size the harness renders (448 x 448), with gradients, blocks and sensor-like noise."""
+    y, x = np.mgrid[0:size, 0:size]
+    rgb = np.stack([(x * 255 // size), (y * 255 // size), ((x // 56 + y // 56) % 2) * 160 + 40], axis=-1)
+    rng = np.random.default_rng(0)
+    rgb = np.clip(rgb + rng.integers(-3, 4, rgb.shape), 0, 255).astype(np.uint8)
+    return Image.fromarray(rgb)
+
+
+def ms(seconds: float) -> float:
+    return round(seconds * 1e3, 3)
+
+
+def decode_speed(decoder: Decoder, batch, tokens: int, repeats: int) -> dict:
+    bundle = decoder.bundle
+    suppress = sorted(set(decoder.always_blocked) | {bundle.visual_thought_ids.start})
+    prompt_len = batch["input_ids"].shape[1]
+
+    def run_generate(n: int):
+        started = time.perf_counter()
+        out = bundle.model.generate(
+            **batch, max_new_tokens=n, min_new_tokens=n, do_sample=False, suppress_tokens=suppress
+        )
+        return time.perf_counter() - started, out[0, prompt_len:].tolist()
+
+    settings = DecodeSettings(mode="never", max_new_tokens=tokens, ignore_stops=True)
+    runtime_per_token, generate_per_token = [], []
+    runtime_tokens = generate_tokens = None
+    with torch.inference_mode():
+        decoder.decode(batch, DecodeSettings(mode="never", max_new_tokens=8, ignore_stops=True))  # warm both
+        run_generate(8)
+        for _ in range(repeats):  # interleaved, so load changes hit both alike
+            out = decoder.decode(batch, settings)
+            runtime_per_token.append(out.decode_ms / 1e3 / len(out.token_ids))
+            runtime_tokens = out.token_ids
+            t_one, _ = run_generate(1)
+            t_all, generate_tokens = run_generate(tokens)
+            generate_per_token.append((t_all - t_one) / (tokens - 1))
+    runtime_s, generate_s = statistics.median(runtime_per_token), statistics.median(generate_per_token)
+    return {
+        "new_tokens": tokens,
+        "same_tokens": runtime_tokens == generate_tokens,
+        "runtime_ms_per_token": ms(runtime_s),
+        "generate_ms_per_token": ms(generate_s),
+        "runtime_tokens_per_s": round(1 / runtime_s, 1),
+        "generate_tokens_per_s": round(1 / generate_s, 1),
+        "runtime_vs_generate": round(generate_s / runtime_s, 3),
+    }
+
+
+def visual_thought_cost(decoder: Decoder, batch, repeats: int = 40) -> dict:
+    vt = decoder.bundle.visual_thought_ids
+    span = vt.span(decoder.k)
+    text_token = decoder.tokenizer(" the", add_special_tokens=False)["input_ids"][:1]
+    step_s, chunk_s = [], []
+    with torch.inference_mode():
+        seq = CachedSequence(decoder, batch, capacity=repeats * (len(span) + 1) + 16)
+        for _ in range(4):
+            seq.feed(text_token)
+        for _ in range(repeats):
+            started = time.perf_counter()
+            seq.feed(text_token)
+            step_s.append(time.perf_counter() - started)
+            started = time.perf_counter()
+            hidden = seq.feed(span)
+            _ = hidden[1 : 1 + decoder.k].float().cpu()  # H, as the runtime takes it
+            chunk_s.append(time.perf_counter() - started)
+    step, chunk = statistics.median(step_s), statistics.median(chunk_s)
+    return {
+        "decode_step_ms": ms(step),
+        "visual_thought_ms": ms(chunk),
+        "visual_thought_tokens": len(span),
+        "visual_thought_vs_step": round(chunk / step, 3),
+    }
+
+
+def outside_model_share(checkpoint: Path, tokens: int, repeats: int) -> dict:
+    import httpx
+
+    from server.background import BackgroundServer
+    from server.config import CheckpointSpec, ServerConfig
+
+    buffer = io.BytesIO()
+    observation().save(buffer, format="PNG")
+    body = {
+        "goal": GOAL,
+        "image": base64.b64encode(buffer.getvalue()).decode(),
+        "objects": OBJECTS,
+        "constraints": CONSTRAINTS,
+        "max_new_tokens": tokens,
+    }
+    config = ServerConfig(checkpoints=[CheckpointSpec.parse(str(checkpoint))], request_timeout_s=600)
+    shares, walls, model_ms, preprocess, completion = [], [], [], [], []
+    with BackgroundServer(config) as server, httpx.Client(base_url=server.url, timeout=600) as client:
+        deadline = time.monotonic() + 120
+        while client.get("/ready").status_code != 200:
+            if time.monotonic() > deadline:
+                raise RuntimeError("server not ready")
+            time.sleep(0.05)
+        client.post("/plan", json=dict(body, max_new_tokens=8)).raise_for_status()
+        for _ in range(repeats):
+            started = time.perf_counter()
+            response = client.post("/plan", json=body)
+            wall = time.perf_counter() - started
+            response.raise_for_status()
+            plan = response.json()
+            inside = (plan["timing"]["prefill_ms"] + plan["timing"]["decode_ms"]) / 1e3
+            shares.append((wall - inside) / wall)
+            walls.append(wall)
+            model_ms.append(inside * 1e3)
+            preprocess.append(plan["timing"]["preprocess_ms"])
+            completion.append(plan["usage"]["completion_tokens"])
+    share = statistics.median(shares)
+    return {
+        "plan_tokens": statistics.median(completion),
+        "plan_wall_ms": round(statistics.median(walls) * 1e3, 1),
+        "plan_model_ms": round(statistics.median(model_ms), 1),
+        "plan_preprocess_ms": round(statistics.median(preprocess), 2),
+        "plan_outside_model_ms": round((statistics.median(walls) * 1e3 - statistics.median(model_ms)), 2),
+        "outside_model_share": round(share, 4),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "tiny-random")
+    parser.add_argument("--tokens", type=int, default=200, help="new tokens for the decode-speed comparison")
+    parser.add_argument("--plan-tokens", type=int, default=300, help="new tokens of the /plan call")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+
+    bundle = load_planner_model(args.checkpoint)
+    decoder = Decoder(bundle)
+    prompt = build_prompt(bundle.prompt_style, goal=GOAL, objects=[SceneObject(**o) for o in OBJECTS],
+                          constraints=CONSTRAINTS)
+    batch = decoder.encode_prompt(observation(), prompt)
+    figures = {
+        "checkpoint": str(args.checkpoint),
+        "device": str(bundle.device),
+        "torch_threads": torch.get_num_threads(),
+        "prompt_tokens": int(batch["input_ids"].shape[1]),
+    }
+    figures.update(decode_speed(decoder, batch, args.tokens, args.repeats))
+    print(f"decode: runtime {figures['runtime_ms_per_token']} ms/token, generate() "
+          f"{figures['generate_ms_per_token']} ms/token -> {figures['runtime_vs_generate']}x "
+          f"(identical tokens: {figures['same_tokens']})")
+    figures.update(visual_thought_cost(decoder, batch))
+    print(f"visual thought: {figures['visual_thought_ms']} ms for {figures['visual_thought_tokens']} tokens in one "
+          f"forward vs {figures['decode_step_ms']} ms per decode step -> {figures['visual_thought_vs_step']} steps")
+    # What the chunk buys over feeding a thought token by token (as generate() would have to):
+    figures["visual_thought_vs_token_by_token"] = round(
+        figures["visual_thought_vs_step"] / figures["visual_thought_tokens"], 3
+    )
+    figures.update(outside_model_share(args.checkpoint, args.plan_tokens, args.repeats))
+    print(f"/plan of {figures['plan_tokens']} tokens: {figures['plan_wall_ms']} ms wall, "
+          f"{figures['plan_model_ms']} ms in the model -> outside share {figures['outside_model_share']:.2%}")
+    figures["targets"] = {"runtime_vs_generate": ">= 4", "visual_thought_vs_step": "<= 2",
+                          "outside_model_share": "<= 0.05"}
+    figures["targets_met"] = {
+        "runtime_vs_generate": figures["runtime_vs_generate"] >= 4,
+        "visual_thought_vs_step": figures["visual_thought_vs_step"] <= 2,
+        "outside_model_share": figures["outside_model_share"] <= 0.05,
+    }
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
