@@ -32,7 +32,8 @@ from sim_harness.datagen.dataset import (
 from sim_harness.datagen.examples import parse_line
 from sim_harness.datagen.generate import GenerationConfig, generate
 from sim_harness.datagen.modality import ModalityPolicy
-from sim_harness.datagen.records import DemonstrationRecord, ExampleRecord
+from sim_harness.datagen.records import DemonstrationRecord, ExampleRecord, ExampleStep, example_features
+from sim_harness.datagen.skeleton import PlacementMetrics
 from sim_harness.env import KitchenEnv
 from sim_harness.suites import make_instance
 
@@ -110,7 +111,7 @@ def test_every_trace_parses_and_its_answer_equals_the_plan(dataset):
         assert Image.open(dataset / ex.image).size == (448, 448)
 
 
-def test_it_loads_with_the_datasets_json_loader(dataset):
+def test_it_loads_with_the_datasets_json_loader_alone_and_with_another_family(dataset, tmp_path):
     import datasets
 
     loaded = datasets.load_dataset("json", data_files=str(dataset / EXAMPLES), split="train")
@@ -118,6 +119,17 @@ def test_it_loads_with_the_datasets_json_loader(dataset):
     row = loaded[0]
     assert {"id", "goal", "objects", "constraints", "n_arms", "image", "trace", "plan", "steps"} <= set(row)
     assert {"purpose", "constraint_type", "tightness", "modality", "future_image"} <= set(row["steps"][0])
+
+    features = example_features()
+    assert set(features) == set(ExampleRecord.model_fields)
+    assert set(features["steps"].feature) == set(ExampleStep.model_fields)
+    assert set(features["steps"].feature["metrics"]) == set(PlacementMetrics.model_fields)
+    sorting = tmp_path / "sorting"
+    generate(GenerationConfig(suite="sorting/train", n=3, seed=0, workers=1, image_size=64), sorting, progress=False)
+    both = datasets.load_dataset("json", data_files=[str(sorting / EXAMPLES), str(dataset / EXAMPLES)],
+                                 features=features, split="train")
+    assert both.num_rows == N + 3
+    assert both[0]["sorting_regime"] in ("both_valid", "one_valid") and both[N + 2]["sorting_regime"] is None
 
 
 def stats_without_code(folder: Path) -> dict:

@@ -66,9 +66,12 @@ def placement_kind(goal: Goal, obj: str, source: Optional[str], target: str) -> 
 
 def demonstrate(task: DemonstrationTask) -> str:
     """The demonstration line (JSON) of one suite instance: replayed and annotated, or skipped with the reason."""
-    from sim_harness.suites import make_instance
+    from sim_harness.suites import SuiteError, make_instance
 
-    instance = make_instance(task.suite, task.index, task.seed)
+    try:
+        instance = make_instance(task.suite, task.index, task.seed)
+    except SuiteError as exc:  # no solvable draw for this index: counted like any other skipped instance
+        return SkippedRecord(index=task.index, suite=task.suite, seed=task.seed, reason=f"suite: {exc}").model_dump_json()
     return simulate(instance, image_size=task.image_size, mid_episode=task.mid_episode, out=Path(task.out)).model_dump_json()
 
 

@@ -139,9 +139,6 @@ def _simulate(config: GenerationConfig, out: Path, log: DemonstrationLog, bar: t
             while len(pending) < 2 * config.workers and done + len(pending) * per_demo < config.n:
                 pending[submitted] = pool.submit(demonstrate, _task(config, out, submitted))
                 submitted += 1
-            if not pending:  # the estimate says nothing more is needed, yet the count is short: ask for one more
-                pending[submitted] = pool.submit(demonstrate, _task(config, out, submitted))
-                submitted += 1
             take(pending.pop(log.next_index).result())
     finally:
         for future in pending.values():

@@ -98,7 +98,40 @@ class ExampleRecord(_Record):
     sorting_regime: Optional[str] = None
 
 
+def example_features():
+    """The ``datasets.Features`` of examples.jsonl, so files of different families load together (a column that is
+    null throughout one file, such as containment's ``sorting_regime``, would otherwise be typed differently)::
+
+        datasets.load_dataset("json", data_files=[...], features=example_features(), split="train")
+    """
+    from datasets import Features, List, Value
+
+    text, real, integer = Value("string"), Value("float64"), Value("int64")
+    metrics = {
+        "target": text,
+        "target_free_area_before": real,
+        "object_footprint": real,
+        "target_free_area_after": real,
+        "remaining_goal_footprint": real,
+        "cleared_region": text,
+        "cleared_region_free_area_before": real,
+        "cleared_region_remaining_goal_footprint": real,
+    }
+    step = {
+        "subgoal": text, "placement": text, "purpose": text, "constraint_type": text, "tightness": real,
+        "modality": text, "future_image": text, "object": text, "target": text, "actions": List(text),
+        "metrics": metrics,
+    }
+    return Features({
+        "id": text, "suite": text, "seed": integer, "index": integer, "t": integer, "family": text, "goal": text,
+        "objects": List({"name": text, "point": List(real)}), "constraints": List(text), "n_arms": integer,
+        "image": text, "style": text, "k": integer, "trace": text, "plan": List(text), "steps": List(step),
+        "occupancy_ratio": real, "n_prerequisites": integer, "sorting_regime": text,
+    })
+
+
 __all__ = [
+    "example_features",
     "DemonstrationLine",
     "DemonstrationRecord",
     "ExampleRecord",
