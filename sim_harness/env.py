@@ -19,6 +19,7 @@ Skills (the contract's ``Action``):
 from __future__ import annotations
 
 import contextlib
+import io
 import math
 import os
 import tempfile
@@ -35,8 +36,8 @@ from planner.task_language import Fact, Goal, category
 from . import geometry
 from .assets import object_urdf, scenery_urdf
 from .camera import Camera
-from .geometry import Box2D, Disk, Footprint, Rect, Region
-from .scene import ObjectSpec, bounds_of, footprint_of, planar_shape
+from .geometry import Box2D, Footprint, Region
+from .scene import ObjectSpec, bounds_of, door_frame, footprint_of, fridge_keep_out
 
 PENETRATION_TOLERANCE = 0.001  # metres: a place that interpenetrates anything deeper than this fails
 REST_GAP = 0.0005  # metres between a landed object and its support
@@ -65,8 +66,6 @@ class Observation:
     body_names: dict[int, str] = field(default_factory=dict)  # segmentation id -> object name
 
     def png(self) -> bytes:
-        import io
-
         buf = io.BytesIO()
         Image.fromarray(self.rgb).save(buf, format="PNG")
         return buf.getvalue()
@@ -293,11 +292,7 @@ class KitchenEnv:
         return footprint_of(spec, self._poses[name], door_frame)
 
     def _door_frame(self, name: str) -> tuple[float, float, float, float]:
-        spec = self._specs[name]
-        x, y, z, yaw = self._poses[name]
-        hx, hy, hz = spec.door.hinge
-        c, s = math.cos(yaw), math.sin(yaw)
-        return (x + c * hx - s * hy, y + s * hx + c * hy, z + hz, yaw + spec.door.axis_sign * self._doors[name])
+        return door_frame(self._specs[name], self._poses[name], self._doors[name])
 
     def region(self, name: str) -> Region:
         """Where things go in or on ``name``: a container's interior floor, or the counter top (with the fridge
@@ -310,34 +305,9 @@ class KitchenEnv:
             lo, hi = self.aabb(name)
             return Region(name, "box", Box2D(lo[0], lo[1], hi[0], hi[1]), float(hi[2]))
         lo, hi = self.aabb(name)
-        keep_out = tuple(self._fridge_keep_out(f) for f, s in self._specs.items() if s.door is not None)
+        keep_out = tuple(fridge_keep_out(s, self._poses[f], float(lo[0])) for f, s in self._specs.items()
+                         if s.door is not None)
         return Region(name, "box", Box2D(lo[0], lo[1], hi[0], hi[1]), float(hi[2]), keep_out)
-
-    def _fridge_keep_out(self, name: str) -> Box2D:
-        """The door's swept area and the counter strip in front of the fridge opening."""
-        spec = self._specs[name]
-        saved = self._doors[name]
-        corners = []
-        for angle in np.linspace(0.0, spec.door.open_angle, 8):
-            self._doors[name] = float(angle)
-            for s in spec.door.shapes:
-                if s.collide:
-                    b = planar_shape(s, self._door_frame(name))
-                    for sx in (-1, 1):
-                        for sy in (-1, 1):
-                            corners.append(_rect_corner(b, sx, sy))
-        self._doors[name] = saved
-        lo, _ = self.aabb(name)
-        flo, fhi = self.interior_bounds(name)
-        corners += [(self._counter_front(), flo[1]), (self._counter_front(), fhi[1]), (lo[0], flo[1])]
-        xs, ys = zip(*corners)
-        return Box2D(min(xs) - 0.02, min(ys) - 0.02, max(xs) + 0.02, max(ys) + 0.02)
-
-    def _counter_front(self) -> float:
-        for n, s in self._specs.items():
-            if s.category == "counter":
-                return float(self.aabb(n)[0][0])
-        return 0.0
 
     def occupants(self, region_name: str) -> list[str]:
         """Objects taking up the region: inside a container, or resting directly on the counter/surface."""
@@ -649,13 +619,3 @@ class KitchenEnv:
         keep = fp.covers(gx, gy)
         pts = np.c_[gx[keep], gy[keep]]
         return np.vstack([[cx, cy], pts]) - np.array([cx, cy])
-
-
-def _rect_corner(shape, sx: int, sy: int) -> tuple[float, float]:
-    if isinstance(shape, Rect):
-        c, s = math.cos(shape.yaw), math.sin(shape.yaw)
-        lx, ly = sx * shape.hx, sy * shape.hy
-        return shape.cx + c * lx - s * ly, shape.cy + s * lx + c * ly
-    if isinstance(shape, Disk):
-        return shape.cx + sx * shape.r, shape.cy + sy * shape.r
-    return shape.x0 + sx * shape.r, shape.y0 + sy * shape.r

@@ -276,6 +276,19 @@ def _best(grid: _Grid, free: np.ndarray, prefer: tuple[float, float]) -> Optiona
     return float(grid.x[i, j]), float(grid.y[i, j])
 
 
+def spots(
+    footprint: Footprint,
+    region: Region,
+    occupants: Iterable[Footprint],
+    margin: float = DEFAULT_MARGIN,
+    cell: float = FIT_CELL,
+) -> np.ndarray:
+    """All box-centre positions (N, 2) on the grid where the footprint fits in the region clear of the occupants."""
+    grid = _grid(region, occupants, margin, cell)
+    free = ~_conflicts(grid, footprint)
+    return np.c_[grid.x[free], grid.y[free]]
+
+
 def find_spot(
     footprint: Footprint,
     region: Region,

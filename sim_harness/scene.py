@@ -12,6 +12,8 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Literal, Optional
 
+import numpy as np
+
 from .geometry import Box2D, Disk, Footprint, Rect, Shape2D, Stadium
 
 Vec3 = tuple[float, float, float]
@@ -432,3 +434,27 @@ def longest_extent(spec: ObjectSpec) -> float:
 
 def inner_radius(spec: ObjectSpec) -> float:
     return spec.interior.half[0]
+
+
+def door_frame(spec: ObjectSpec, pose: tuple[float, float, float, float], angle: float
+               ) -> tuple[float, float, float, float]:
+    """The door link's frame (x, y, z, yaw) for the body at ``pose`` with the door at ``angle``."""
+    x, y, z, yaw = pose
+    hx, hy, hz = spec.door.hinge
+    c, s = math.cos(yaw), math.sin(yaw)
+    return (x + c * hx - s * hy, y + s * hx + c * hy, z + hz, yaw + spec.door.axis_sign * angle)
+
+
+def fridge_keep_out(spec: ObjectSpec, pose: tuple[float, float, float, float], front_x: float,
+                    margin: float = 0.02) -> Box2D:
+    """Counter area to leave clear around a fridge: its own footprint, its door's swept area, and the strip from
+    the counter's front edge (``front_x``) to its opening, through which the camera sees inside."""
+    boxes = [_shape_box(planar_shape(s, pose)) for s in spec.shapes if s.collide]
+    for angle in np.linspace(0.0, spec.door.open_angle, 8):
+        boxes += [_shape_box(planar_shape(s, door_frame(spec, pose, float(angle)))) for s in spec.door.shapes
+                  if s.collide]
+    it = spec.interior
+    y0, y1 = pose[1] + it.center[1] - it.half[1], pose[1] + it.center[1] + it.half[1]
+    boxes.append(Box2D(front_x, y0, pose[0] + it.center[0] - it.half[0], y1))
+    return Box2D(min(b.xmin for b in boxes) - margin, min(b.ymin for b in boxes) - margin,
+                 max(b.xmax for b in boxes) + margin, max(b.ymax for b in boxes) + margin)

@@ -29,6 +29,7 @@ from .scene import (
     distractor,
     food,
     footprint_of,
+    fridge_keep_out,
     longest_extent,
     minifridge,
     open_container,
@@ -257,7 +258,7 @@ def _layout(rng: np.random.Generator, namer: _Namer, fridge_size: tuple[float, f
     wall_rgb = tuple(float(c) for c in np.clip(np.array([0.86, 0.85, 0.80]) * rng.uniform(0.9, 1.05), 0, 1)) + (1.0,)
     # A backsplash behind the counter, no bigger than the view needs: TinyRenderer's cost grows with the screen
     # area each triangle spans, so large scenery would halve the frame rate.
-    scenery = (Primitive("box", (0.01, width / 2 + 0.25, 0.45), (depth + 0.02, 0.0, height + 0.45), rgba=wall_rgb),)
+    scenery = (Primitive("box", (0.01, width / 2 + 0.5, 0.45), (depth + 0.02, 0.0, height + 0.45), rgba=wall_rgb),)
     return _Layout(bench, fridge, camera, anchors, scenery)
 
 
@@ -292,16 +293,10 @@ def _frame(target: np.ndarray, direction: np.ndarray, fov_deg: float, points: np
 
 
 def _counter_region(layout: _Layout) -> Region:
-    w, d = layout.counter.shapes[0].size[1], layout.counter.shapes[0].size[0]
-    box = geometry.Box2D(0.0, -w, 2 * d, w)
-    fridge = layout.fridge
-    fy = fridge.pose[1]
-    fhy = fridge.shapes[0].size[1]
-    side = 1 if fy > 0 else -1
-    # Keep the fridge, its door's swing (which reaches a little past the hinge side) and its front clear.
-    near, far = fy - side * (fhy + 0.04), fy + side * (fhy + 0.04 + 0.3 * fhy)
-    keep = geometry.Box2D(0.0, min(near, far), 2 * d, max(near, far))
-    return Region("counter", "box", box, layout.top, (keep,))
+    half_depth, half_width = layout.counter.shapes[0].size[:2]
+    box = geometry.Box2D(0.0, -half_width, 2 * half_depth, half_width)
+    keep = fridge_keep_out(layout.fridge, layout.fridge.pose, 0.0)
+    return Region(layout.counter.name, "box", box, layout.top, (keep,))
 
 
 def _place_on_counter(rng: np.random.Generator, layout: _Layout, spec: ObjectSpec, margin: float = 0.02
@@ -342,9 +337,7 @@ def _fits_inside(container: ObjectSpec, items: list[ObjectSpec], occupants: list
 
 
 def _spots(fp: Footprint, region: Region, occupants: list[Footprint], margin: float) -> np.ndarray:
-    grid = geometry._grid(region, occupants, margin, 0.01)
-    free = ~geometry._conflicts(grid, fp)
-    return np.c_[grid.x[free], grid.y[free]]
+    return geometry.spots(fp, region, occupants, margin, cell=0.01)
 
 
 def _at(spec: ObjectSpec, fp: Footprint, x: float, y: float, z: float, parent: str) -> ObjectSpec:
