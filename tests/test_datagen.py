@@ -174,6 +174,11 @@ def test_an_interrupted_run_never_looks_finished_and_resumes_to_the_same_set(dat
 def test_resuming_with_other_settings_is_refused(dataset, tmp_path):
     with pytest.raises(DatasetError, match="seed: folder has 0, asked 1"):
         generate(GenerationConfig(suite=SUITE, n=N, seed=1, workers=1), dataset, progress=False)
+    with pytest.raises(DatasetError, match=rf"holds \d+ examples, fewer than the {N + 50} asked for"):
+        write_variant(dataset, tmp_path / "more", VariantConfig(), n=N + 50)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(DatasetError, match="is not a folder"):
+        generate(GenerationConfig(suite=SUITE, n=N, seed=0, workers=1), tmp_path / "file", progress=False)
     result = subprocess.run(
         [sys.executable, "-m", "sim_harness", "datagen", "variant", "--src", str(tmp_path), "--out", str(tmp_path / "v")],
         cwd=REPO, capture_output=True, text=True,

@@ -39,6 +39,7 @@ IMAGES = "images"
 EXAMPLES = "examples.jsonl"
 STATS = "stats.json"
 LLM_CACHE = "llm_expansions.jsonl"
+SETTINGS_KEYS = ("suite", "seed", "image_size", "mid_episode", "n")
 
 LINE = TypeAdapter(DemonstrationLine)
 
@@ -62,9 +63,13 @@ def read_settings(folder: Path) -> dict[str, Any]:
     if not path.is_file():
         raise DatasetError(f"{folder}: no {DATAGEN_JSON}; this is not a generated dataset folder")
     try:
-        return json.loads(path.read_text())
+        settings = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{path}: not JSON ({exc.msg})") from exc
+    missing = [k for k in SETTINGS_KEYS if not isinstance(settings, dict) or k not in settings]
+    if missing:
+        raise DatasetError(f"{path}: missing {', '.join(missing)}")
+    return settings
 
 
 class DemonstrationLog:
@@ -183,10 +188,16 @@ def choose_modalities(pieces: Sequence[ExampleSlice], policy: ModalityPolicy) ->
     return threshold, labels
 
 
+def make_folder(path: Path) -> None:
+    if path.exists() and not path.is_dir():
+        raise DatasetError(f"{path} exists and is not a folder")
+    path.mkdir(parents=True, exist_ok=True)
+
+
 def _prepare(src: Path, out: Path, settings: dict[str, Any], n: int) -> None:
     """Make ``out`` ready for a variant: linked to ``src`` when it is another folder, and without the old variant
     (removed before the new one is half-written)."""
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     if src.resolve() != out.resolve():
         for name in (DEMONSTRATIONS, IMAGES):
             _link(out, src, name)

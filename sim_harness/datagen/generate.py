@@ -28,6 +28,7 @@ from .dataset import (
     DatasetError,
     DemonstrationLog,
     VariantConfig,
+    make_folder,
     read_settings,
     write_atomic,
     write_variant,
@@ -66,7 +67,7 @@ def _check_suite(suite: str) -> None:
 
 
 def _open_folder(config: GenerationConfig, out: Path) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     created_with = None
     if (out / DATAGEN_JSON).exists():
         settings = read_settings(out)
