@@ -468,8 +468,7 @@ class KitchenEnv:
             for other in self._specs:
                 if other == name or other in held:
                     continue
-                blocker = self._penetration(name, other, link=0)
-                if blocker is not None:
+                if self._penetration(name, other, link=0) is not None:
                     self._set_door(name, closed)
                     return StepResult(False, f"{name} door is blocked by {other}")
         return StepResult(True)

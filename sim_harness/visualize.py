@@ -19,6 +19,6 @@ def labelled(obs: Observation, scale: int = 2) -> Image.Image:
         r = 2 * scale
         draw.ellipse((x - r, y - r, x + r, y + r), fill=(255, 255, 0), outline=(0, 0, 0))
         left, top, right, bottom = draw.textbbox((x + 3 * scale, y - 6 * scale), obj.name, font=font)
-        draw.rectangle((left - 2, top - 1, right + 2, bottom + 1), fill=(0, 0, 0))
+        draw.rectangle((left - 2, top - 1, right + 2, bottom + 2 * scale), fill=(0, 0, 0))
         draw.text((x + 3 * scale, y - 6 * scale), obj.name, fill=(255, 255, 255), font=font)
     return image

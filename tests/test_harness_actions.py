@@ -255,3 +255,26 @@ def test_unknown_objects_and_bad_places_are_reasons_not_crashes(closed_fridge_en
     assert env.step(Action(op="pick", object="bowl_1")).ok
     assert env.step(place("bowl_1", "bowl_1", (500, 500))).reason == "cannot place bowl_1 on or in bowl_1"
     assert not env.step(place("bowl_1", "counter_1", (0, 0))).ok  # the wall, not the counter
+
+
+def test_a_door_whose_swing_is_blocked_does_not_open():
+    scene = kitchen(bowl("bowl_1", 0.02, 0.42), door_open=False)
+    with KitchenEnv(hand_built(scene, containment("bowl_1"))) as env:
+        result = env.step(Action(op="open", object="minifridge_1"))
+        assert not result.ok and result.reason == "minifridge_1 door is blocked by bowl_1"
+        assert not env.door_open("minifridge_1")
+        assert env.step(Action(op="pick", object="bowl_1")).ok
+        assert env.step(place("bowl_1", "counter_1", aim(env, 0.3, -0.4, TOP))).ok
+        assert env.step(Action(op="open", object="minifridge_1")).ok
+
+
+def test_two_arms_hold_two_objects():
+    scene = kitchen(bowl("bowl_1", 0.3, -0.3), bowl("bowl_2", 0.3, 0.0), door_open=False)
+    with KitchenEnv(hand_built(scene, containment("bowl_1", "bowl_2"), n_arms=2)) as env:
+        assert env.step(Action(op="pick", object="bowl_1")).ok
+        assert env.step(Action(op="pick", object="bowl_2")).ok
+        assert env.hands == ("bowl_1", "bowl_2")
+        assert env.step(Action(op="open", object="minifridge_1")).reason == "hands full: open needs a free hand"
+        obs = env.observe()
+        assert {"bowl_1", "bowl_2"} <= {o.name for o in obs.objects}
+        assert obs.n_arms == 2 and "bowl_2 is held" in obs.constraints

@@ -63,3 +63,20 @@ def test_bad_suites_are_named():
         make_instance("containment/ood", 0, 0)
     with pytest.raises(SuiteError, match="index and seed must be >= 0"):
         make_instance("containment/id", -1, 0)
+
+
+def test_render_writes_a_labelled_picture(tmp_path):
+    from PIL import Image
+    from typer.testing import CliRunner
+
+    from sim_harness.cli import app
+
+    out = tmp_path / "scene.png"
+    result = CliRunner().invoke(app, ["render", "--suite", "containment/id", "--index", "0", "--size", "128",
+                                      "--scale", "2", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "inside minifridge_1" in result.output
+    with Image.open(out) as image:
+        assert image.size == (256, 256)
+    bad = CliRunner().invoke(app, ["render", "--suite", "nope/id", "--index", "0", "--out", str(out)])
+    assert bad.exit_code != 0 and "unknown suite 'nope/id'" in bad.output
