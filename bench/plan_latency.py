@@ -8,7 +8,7 @@
    forwards: the runtime feeds each of its N tokens; ``generate`` runs N - 1 forwards after its prefill, timed as
    t(N) - t(1).
 2. One visual thought (``<|vt_start|>`` + K pads + ``<|vt_end|>`` as one chunk) vs one decode step, both one
-   forward through the same warm KV cache, alternated so the context length is the same.
+   forward through the same warm KV cache, alternated so the context length is the same; best of 60 each.
 3. The share of a ``POST /plan`` call spent outside the model (HTTP, JSON, base64 + PNG decode, prompt building,
    chat template, tokenisation, image preprocessing, parsing): a real server on a free loopback port, a 448 x 448
    PNG observation (the harness's frame size), a plan of ~300 new tokens. outside = client wall time - (prefill_ms + decode_ms).
@@ -103,7 +103,7 @@ def decode_speed(decoder: Decoder, batch, tokens: int, repeats: int) -> dict:
     }
 
 
-def visual_thought_cost(decoder: Decoder, batch, repeats: int = 40) -> dict:
+def visual_thought_cost(decoder: Decoder, batch, repeats: int = 60) -> dict:
     vt = decoder.bundle.visual_thought_ids
     span = vt.span(decoder.k)
     text_token = decoder.tokenizer(" the", add_special_tokens=False)["input_ids"][:1]
@@ -120,10 +120,13 @@ def visual_thought_cost(decoder: Decoder, batch, repeats: int = 40) -> dict:
             hidden = seq.feed(span)
             _ = hidden[1 : 1 + decoder.k].float().cpu()  # H, as the runtime takes it
             chunk_s.append(time.perf_counter() - started)
-    step, chunk = statistics.median(step_s), statistics.median(chunk_s)
+    # Best of N: each figure is a few milliseconds, so the minimum is the cost without other processes' noise.
+    step, chunk = min(step_s), min(chunk_s)
     return {
         "decode_step_ms": ms(step),
         "visual_thought_ms": ms(chunk),
+        "decode_step_median_ms": ms(statistics.median(step_s)),
+        "visual_thought_median_ms": ms(statistics.median(chunk_s)),
         "visual_thought_tokens": len(span),
         "visual_thought_vs_step": round(chunk / step, 3),
     }

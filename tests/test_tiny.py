@@ -200,3 +200,43 @@ def test_8b_config_on_meta_device_takes_the_vt_token_path():
         positions = torch.arange(3, 21, device="meta").view(1, 1, -1).expand(3, 1, -1)
         out = language_model(input_ids=span, position_ids=positions, cache=cache, use_cache=True)
     assert out.last_hidden_state[0, 1:17].shape == (16, 4096)  # H: K x d
+
+
+def test_a_hub_base_that_is_not_cached_is_a_clear_error_not_a_download(tiny_checkpoint, tmp_path):
+    import shutil
+
+    from planner.modeling import ModelLoadError
+
+    root = tmp_path / "hub-base"
+    shutil.copytree(tiny_checkpoint, root, ignore=shutil.ignore_patterns("base"))
+    manifest = Manifest.load(root)
+    manifest.base_model = "Qwen/Qwen3-VL-8B-Instruct"
+    manifest.save(root)
+    with pytest.raises(ModelLoadError, match="download it first"):
+        load_planner_model(root)
+
+
+def test_projection_head_round_trip_and_bad_files(tmp_path):
+    from planner.latent import (
+        ProjectionHead,
+        ProjectionHeadConfig,
+        ProjectionHeadError,
+        decode_latent,
+        encode_latent,
+        load_projection_head,
+        save_projection_head,
+    )
+
+    head = ProjectionHead(ProjectionHeadConfig(in_features=64, out_features=32, hidden_features=48))
+    path = save_projection_head(head, tmp_path / "f_phi.safetensors")
+    loaded = load_projection_head(path)
+    h = torch.randn(16, 64)
+    assert loaded.config == head.config and torch.equal(loaded(h), head(h)) and loaded(h).shape == (16, 32)
+    (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ProjectionHeadError, match="not a readable safetensors"):
+        load_projection_head(tmp_path / "junk.safetensors")
+    with pytest.raises(ProjectionHeadError, match="not found"):
+        load_projection_head(tmp_path / "missing.safetensors")
+    latent = encode_latent(h, step=3)
+    assert latent.shape == (16, 64) and latent.step == 3
+    assert np.array_equal(decode_latent(latent), h.numpy())
