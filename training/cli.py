@@ -1,0 +1,116 @@
+"""``python -m training``: the curriculum and its visual-target cache.
+
+    python -m training curriculum --config configs/tiny.toml
+    python -m training curriculum --config configs/tiny.toml --stage 2 --data data/tiny-always --max-steps 5
+    accelerate launch -m training curriculum --config configs/qwen3-vl-8b.toml      (several GPUs)
+    python -m training targets --config configs/qwen3-vl-8b.toml                    (encode Z_gt only)
+
+Exit codes: 0 done (or stages left for a later --stage), 2 a config, dataset or base model that cannot be used,
+130 stopped by SIGINT/SIGTERM after saving (run the same command again to resume), 1 anything else.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, List, Optional, Sequence
+
+import typer
+
+app = typer.Typer(add_completion=False, help="The three-stage SFT curriculum of the APIVOT planner.")
+
+ConfigOpt = Annotated[Path, typer.Option("--config", help="The run's TOML config (configs/NAME.toml).")]
+DataOpt = Annotated[Optional[List[str]], typer.Option(help="Dataset folder for every stage (repeatable; overrides the config).")]
+OutOpt = Annotated[Optional[str], typer.Option(help="Run folder; the final checkpoint is written there.")]
+MaxStepsOpt = Annotated[Optional[int], typer.Option(help="Optimizer steps per stage (overrides epochs).")]
+BaseOpt = Annotated[Optional[str], typer.Option(help="Base model: checkpoint folder, model folder or hub id.")]
+
+
+def _fail(message: str, code: int = 2) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _config(config: Path, data, out, max_steps, base_model):
+    from .config import ConfigError, apply_overrides, load_config
+
+    try:
+        return apply_overrides(load_config(config), data=data, out=out, max_steps=max_steps, base_model=base_model)
+    except ConfigError as exc:
+        _fail(str(exc))
+
+
+@app.command()
+def curriculum(
+    config: ConfigOpt,
+    stage: Annotated[Optional[int], typer.Option(help="Train only this stage (1-based); it starts from the previous enabled stage's result.")] = None,
+    skip_stage: Annotated[Optional[List[int]], typer.Option(help="Leave this stage out (repeatable): the ablations of appendix C.2.")] = None,
+    data: DataOpt = None,
+    out: OutOpt = None,
+    max_steps: MaxStepsOpt = None,
+    base_model: BaseOpt = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar with the loss components.")] = True,
+) -> None:
+    """Train the stages in order (resuming a run folder where it stopped) and write the final checkpoint."""
+    settings = _config(config, data, out, max_steps, base_model)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from .data import DataError
+    from .metrics import read_metrics, stage_summary
+    from .model import ModelSetupError
+    from .train import RunLayout, TrainingError, TrainingInterrupted, run_curriculum
+
+    from planner.latent import ProjectionHeadError
+    from planner.modeling import ModelLoadError
+
+    try:
+        final = run_curriculum(settings, only_stage=stage, skip_stages=skip_stage or (), progress=progress)
+    except TrainingInterrupted as exc:
+        _fail(str(exc), 130)
+    except (DataError, ModelSetupError, ModelLoadError, ProjectionHeadError, TrainingError) as exc:
+        _fail(str(exc))
+    records = read_metrics(RunLayout(settings.out_dir).metrics_file)
+    for s in settings.stages:
+        summary = stage_summary(records, s.name)
+        if summary is not None:
+            typer.echo(json.dumps(summary))
+    if final is not None:
+        typer.echo(f"wrote {final} (serve it: python -m server --checkpoint {final})")
+    else:
+        typer.echo(f"stages left to train in {settings.out_dir}; the final checkpoint is written after the last one")
+
+
+@app.command()
+def targets(
+    config: ConfigOpt,
+    data: DataOpt = None,
+    out: OutOpt = None,
+    base_model: BaseOpt = None,
+) -> None:
+    """Encode the visual targets Z_gt of every stage's dataset into the cache (training does this too)."""
+    settings = _config(config, data, out, None, base_model)
+    from .data import DataError, load_examples
+    from .model import ModelSetupError, load_trainee, resolve_base, resolve_device, resolve_dtype
+    from .targets import build_visual_targets
+
+    from planner.modeling import ModelLoadError
+
+    device = resolve_device(settings.device)
+    try:
+        base = resolve_base(settings.base_model, settings.num_latent_tokens)
+        trainee = load_trainee(settings, base, start_from=None, device=device, dtype=resolve_dtype(settings.dtype, device))
+        paths = set()
+        for s in settings.stages:
+            if s.enabled and s.needs_visual_targets:
+                examples = load_examples(settings.stage_data(s), prompt_style=settings.prompt_style,
+                                         k=settings.num_latent_tokens)
+                paths.update(p for e in examples for p in e.thought_images)
+    except (DataError, ModelSetupError, ModelLoadError) as exc:
+        _fail(str(exc))
+    table = build_visual_targets(trainee.qwen, trainee.processor, sorted(paths), k=settings.num_latent_tokens,
+                                 size=settings.visual_target_size, cache_dir=settings.cache_dir)
+    typer.echo(json.dumps({"images": len(table), "cache": str(settings.cache_dir)}))
+
+
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    app(args=None if argv is None else list(argv), prog_name="python -m training")

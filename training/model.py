@@ -1,0 +1,365 @@
+"""The model being trained: the base Qwen3-VL with LoRA (or a full language-model fine-tune), the new token rows,
+f_phi, Stage 1's ground-truth injection, and the stage result folders in the checkpoint format of planner.manifest.
+
+What trains (seed appendix B.2):
+- LoRA (r 16, alpha 32) on the language model's q/k/v/o/gate/up/down projections only; the vision tower stays frozen,
+  since Z_gt is its own output;
+- the rows of the three visual-thought tokens in ``embed_tokens`` and in the untied ``lm_head`` (PEFT
+  ``trainable_token_indices``: only those rows train and are saved);
+- f_phi, in the stages whose lambda_vis > 0.
+With ``full_finetune`` every language-model weight trains instead (embeddings and lm_head whole), still never the
+vision tower, and the result is a plain base model folder.
+
+Shapes: B batch, L sequence, d hidden size, V vocabulary rows, N visual thoughts, K pads each, d_E feature size.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from peft import LoraConfig, PeftModel, get_peft_model
+from torch import nn
+
+from planner.latent import ProjectionHead, ProjectionHeadConfig, load_projection_head, save_projection_head
+from planner.manifest import MANIFEST_NAME, Manifest, ManifestError, resolve_ref
+from planner.modeling import (
+    ImageTextProcessor,
+    VisualThoughtTokenIds,
+    add_visual_thought_tokens,
+    check_processor_matches_model,
+    load_base_model,
+    load_processor,
+)
+
+from .collator import IGNORE, model_inputs
+from .config import TrainConfig
+
+ADAPTER_DIR = "adapter"
+BASE_DIR = "base"
+F_PHI_FILE = "f_phi.safetensors"
+
+
+class ModelSetupError(ValueError):
+    """A base model or stage result that cannot be trained from, with the reason."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Where the weights come from
+
+
+@dataclass(frozen=True)
+class BaseSource:
+    """The run's starting point, from ``base_model``: a planner checkpoint, a model folder or a hub id."""
+
+    model_ref: str  # folder or hub id of the base weights
+    processor_ref: str  # folder or hub id of the processor (tokenizer, image processor, chat template)
+    f_phi: Optional[Path]  # a trained or initial f_phi to start from
+
+    @property
+    def local(self) -> bool:
+        return Path(self.model_ref).is_dir()
+
+
+def resolve_base(ref: str, k: int) -> BaseSource:
+    folder = Path(ref)
+    if not (folder / MANIFEST_NAME).is_file():
+        return BaseSource(model_ref=ref, processor_ref=ref, f_phi=None)
+    try:
+        manifest = Manifest.load(folder)
+    except ManifestError as exc:
+        raise ModelSetupError(str(exc)) from exc
+    if manifest.kind != "model" or not manifest.base_model:
+        raise ModelSetupError(f"{folder}: base_model must be a model checkpoint, this one is {manifest.kind!r}")
+    if manifest.adapter:
+        raise ModelSetupError(
+            f"{folder}: this checkpoint has a LoRA adapter; train from its base model, or from a full fine-tune "
+            "(full_finetune = true writes a plain base model)"
+        )
+    if manifest.num_latent_tokens != k:
+        raise ModelSetupError(f"{folder}: its num_latent_tokens is {manifest.num_latent_tokens}, the run's is {k}")
+    f_phi = folder / manifest.projection_head if manifest.projection_head else None
+    return BaseSource(
+        model_ref=resolve_ref(folder, manifest.base_model),
+        processor_ref=resolve_ref(folder, manifest.processor or manifest.base_model),
+        f_phi=f_phi,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Building the trainee
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto``: cuda when present, else cpu."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
+    """``auto``: bfloat16 on cuda, float32 on cpu."""
+    if name == "auto":
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
+    return getattr(torch, name)
+
+
+@dataclass
+class Trainee:
+    """Everything one stage trains, and what is needed to save it."""
+
+    model: nn.Module  # the PeftModel (LoRA) or the Qwen3-VL model itself (full fine-tune)
+    qwen: nn.Module  # the Qwen3VLForConditionalGeneration being called (LoRA layers injected in place)
+    processor: ImageTextProcessor
+    vt_ids: VisualThoughtTokenIds
+    f_phi: ProjectionHead  # float32
+    full_finetune: bool
+
+    def language_model_parameters(self) -> list[tuple[str, nn.Parameter]]:
+        """The trainable weights besides f_phi."""
+        return [(n, p) for n, p in self.model.named_parameters() if p.requires_grad]
+
+
+def lora_config(config: TrainConfig, vt_ids: VisualThoughtTokenIds) -> LoraConfig:
+    rows = list(vt_ids.as_tuple())
+    return LoraConfig(
+        r=config.lora.r,
+        lora_alpha=config.lora.alpha,
+        lora_dropout=config.lora.dropout,
+        target_modules=list(config.lora.target_modules),
+        trainable_token_indices={"embed_tokens": rows, "lm_head": rows},
+        bias="none",
+    )
+
+
+def load_trainee(
+    config: TrainConfig,
+    base: BaseSource,
+    *,
+    start_from: Optional[Path],
+    device: torch.device,
+    dtype: torch.dtype,
+) -> Trainee:
+    """The base (or the previous stage's result, ``start_from``) ready to train on ``device``."""
+    model_ref, processor_ref = base.model_ref, base.processor_ref
+    if config.full_finetune and start_from is not None:
+        model_ref = processor_ref = str(start_from / BASE_DIR)
+    processor = load_processor(processor_ref)
+    model = load_base_model(model_ref, device=device, dtype=dtype)
+    f_phi_path = start_from / F_PHI_FILE if start_from is not None else base.f_phi
+    f_phi = load_projection_head(f_phi_path, device=device) if f_phi_path is not None else None
+    adapter = start_from / ADAPTER_DIR if start_from is not None and not config.full_finetune else None
+    return prepare_trainee(config, model, processor, adapter=adapter, f_phi=f_phi)
+
+
+def prepare_trainee(
+    config: TrainConfig,
+    model,
+    processor: ImageTextProcessor,
+    *,
+    adapter: Optional[Path] = None,
+    f_phi: Optional[ProjectionHead] = None,
+) -> Trainee:
+    """Make a loaded Qwen3-VL model trainable as configured: visual-thought tokens, LoRA (a new one, or ``adapter``
+    to continue) or a full fine-tune, f_phi (a new one when None), gradient checkpointing."""
+    device = model.device
+    check_processor_matches_model(processor, model)
+    vt_ids = add_visual_thought_tokens(model, processor.tokenizer)
+    model.config.use_cache = False
+    if config.full_finetune:
+        model.requires_grad_(False)
+        model.model.language_model.requires_grad_(True)
+        model.lm_head.requires_grad_(True)
+        peft_or_model, qwen = model, model
+    else:
+        if adapter is not None:
+            peft_or_model = PeftModel.from_pretrained(model, str(adapter), is_trainable=True)
+        else:
+            peft_or_model = get_peft_model(model, lora_config(config, vt_ids))
+        qwen = peft_or_model.get_base_model()
+    check_vision_tower_frozen(qwen)
+
+    text, vision = qwen.config.text_config, qwen.config.vision_config
+    if f_phi is None:
+        f_phi = ProjectionHead(ProjectionHeadConfig(text.hidden_size, vision.out_hidden_size, config.f_phi_hidden))
+    if (f_phi.config.in_features, f_phi.config.out_features) != (text.hidden_size, vision.out_hidden_size):
+        raise ModelSetupError(
+            f"f_phi maps {f_phi.config.in_features} -> {f_phi.config.out_features} features, the model needs "
+            f"{text.hidden_size} -> {vision.out_hidden_size}"
+        )
+    f_phi = f_phi.to(device=device, dtype=torch.float32)
+
+    use_checkpointing = config.gradient_checkpointing
+    if use_checkpointing is None:
+        use_checkpointing = device.type == "cuda"
+    if use_checkpointing:
+        # Non-reentrant: the injected targets and the frozen embeddings are inputs without requires_grad.
+        qwen.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    return Trainee(peft_or_model, qwen, processor, vt_ids, f_phi, config.full_finetune)
+
+
+def check_vision_tower_frozen(qwen: nn.Module) -> None:
+    """Z_gt is the vision tower's own output, so nothing in it may train: no LoRA layer, no trainable weight."""
+    for name, module in qwen.model.visual.named_modules():
+        if hasattr(module, "lora_A"):
+            raise ModelSetupError(f"LoRA reached the vision tower ({name}); restrict lora.target_modules")
+    trainable = [n for n, p in qwen.model.visual.named_parameters() if p.requires_grad]
+    if trainable:
+        raise ModelSetupError(f"vision tower weights would train: {trainable[:3]}")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The forward pass and the three loss components
+
+
+@contextmanager
+def inject_visual_targets(qwen: nn.Module, pad_id: int, targets: torch.Tensor):
+    """Stage 1: Z_gt [N, K, d] replaces the input embeddings at the N*K ``<|vt_pad|>`` positions.
+
+    A forward hook on the embedding module the model calls (PEFT's wrapper when token rows train), so input_ids
+    still reach the model and M-RoPE, the image placeholders and DeepStack work exactly as without injection.
+    """
+    embed = qwen.get_input_embeddings()
+
+    def replace_pads(module, args, output):  # output: [B, L, d]
+        pads = args[0] == pad_id  # [B, L]
+        rows = targets.reshape(-1, output.shape[-1])  # [N*K, d], row-major over (batch, position) like pads
+        if int(pads.sum()) != rows.shape[0]:
+            raise ValueError(f"{int(pads.sum())} pad positions but {rows.shape[0]} target rows to inject")
+        return output.masked_scatter(pads.unsqueeze(-1), rows.to(output.dtype))
+
+    handle = embed.register_forward_hook(replace_pads)
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+def mean_or_zero(values: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+    return values.mean() if values.numel() else anchor.sum() * 0.0
+
+
+def token_losses(hidden: torch.Tensor, lm_head: nn.Module, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """(CE_trace, CE_plan): next-token cross-entropy over the labelled trace and plan tokens, fp32.
+
+    The logits are computed only at the labelled positions: on the 8B a full [B, L, V] fp32 logit tensor would be
+    several GB.
+    """
+    labels = batch["labels"][:, 1:]  # [B, L-1]: position t predicts token t+1
+    selected = labels != IGNORE
+    logits = lm_head(hidden[:, :-1][selected]).float()  # [T, V]
+    ce = F.cross_entropy(logits, labels[selected], reduction="none")  # [T]
+    trace = batch["trace_mask"][:, 1:][selected]
+    plan = batch["plan_mask"][:, 1:][selected]
+    return mean_or_zero(ce[trace], logits), mean_or_zero(ce[plan], logits)
+
+
+def visual_alignment_loss(
+    hidden: torch.Tensor, input_ids: torch.Tensor, pad_id: int, k: int, f_phi: nn.Module, z_gt: Optional[torch.Tensor]
+) -> torch.Tensor:
+    """L_vis = mean over thoughts and their K tokens of 1 - cos(f_phi(H), Z_gt), in fp32.
+
+    H is the last-layer (post-norm) hidden state AT each pad, unshifted, as the runtime reads the latent state.
+    """
+    pads = input_ids == pad_id  # [B, L]
+    if not bool(pads.any()):
+        # A batch without thoughts (Stage 3) still touches f_phi, so that every process of a multi-GPU run reduces
+        # the same parameters.
+        return sum(p.sum() for p in f_phi.parameters()) * 0.0
+    latent_state = hidden[pads].float().view(-1, k, hidden.shape[-1])  # H: [N, K, d]
+    z = f_phi(latent_state)  # [N, K, d_E]
+    if z_gt is None or z_gt.shape != z.shape:
+        raise ValueError(f"visual targets of shape {None if z_gt is None else tuple(z_gt.shape)} for thoughts {tuple(z.shape)}")
+    return (1.0 - F.cosine_similarity(z, z_gt.float(), dim=-1)).mean()
+
+
+class CurriculumModel(nn.Module):
+    """The model and f_phi as one module (one DDP wrapper), whose forward returns the three loss components."""
+
+    def __init__(self, qwen: nn.Module, f_phi: nn.Module, vt_ids: VisualThoughtTokenIds, k: int):
+        super().__init__()
+        self.qwen = qwen
+        self.f_phi = f_phi
+        self.vt = vt_ids
+        self.k = k
+
+    def forward(self, batch: dict, *, inject: bool, align: bool) -> dict[str, torch.Tensor]:
+        z_gt = batch.get("visual_targets")  # [N, K, d_E] or absent
+        injection = nullcontext()
+        if inject and bool((batch["input_ids"] == self.vt.pad).any()):
+            if z_gt is None:
+                raise ValueError("Stage 1 injection needs visual targets for the batch's thoughts")
+            injection = inject_visual_targets(self.qwen, self.vt.pad, z_gt)
+        with injection:
+            hidden = self.qwen.model(**model_inputs(batch), use_cache=False).last_hidden_state  # [B, L, d]
+        ce_trace, ce_plan = token_losses(hidden, self.qwen.lm_head, batch)
+        if align:
+            l_vis = visual_alignment_loss(hidden, batch["input_ids"], self.vt.pad, self.k, self.f_phi, z_gt)
+        else:
+            l_vis = torch.zeros((), device=hidden.device)
+        return {"ce_plan": ce_plan, "ce_trace": ce_trace, "l_vis": l_vis}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Saving: stage results are planner checkpoints
+
+
+def link_or_copy_tree(src: Path, dst: Path) -> None:
+    """dst as a copy of src whose files are hard links where the filesystem allows (a base model is GBs)."""
+
+    def link(s, d):
+        try:
+            os.link(s, d)
+        except OSError:
+            shutil.copy2(s, d)
+
+    shutil.copytree(src, dst, copy_function=link, symlinks=False)
+
+
+def save_stage_result(
+    trainee: Trainee,
+    folder: Path,
+    *,
+    config: TrainConfig,
+    base_model_ref: str,
+    processor_ref: Optional[str],
+    notes: str,
+) -> Path:
+    """Write a servable checkpoint folder (planner.json, adapter/ or base/, f_phi) atomically: built under a temp
+    name and renamed, so a folder under the final name is always complete.
+
+    ``base_model_ref`` / ``processor_ref`` are what planner.json names (relative to ``folder``, or hub ids); a full
+    fine-tune names its own ``base/``, which holds its processor too.
+    """
+    tmp = folder.with_name(f".{folder.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    if trainee.full_finetune:
+        trainee.qwen.save_pretrained(tmp / BASE_DIR)
+        trainee.processor.save_pretrained(tmp / BASE_DIR)
+        base_model_ref, processor_ref, adapter = BASE_DIR, None, None
+    else:
+        trainee.model.save_pretrained(tmp / ADAPTER_DIR)
+        adapter = ADAPTER_DIR
+    save_projection_head(trainee.f_phi, tmp / F_PHI_FILE)
+    Manifest(
+        name=config.name,
+        kind="model",
+        base_model=base_model_ref,
+        processor=processor_ref,
+        adapter=adapter,
+        projection_head=F_PHI_FILE,
+        num_latent_tokens=config.num_latent_tokens,
+        prompt_style=config.prompt_style,
+        notes=notes,
+    ).save(tmp)
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.rename(folder)
+    return folder
