@@ -402,7 +402,7 @@ def _fridge_obstacles(rng: np.random.Generator, layout: _Layout, namer: _Namer, 
 def _sample_containment(rng: np.random.Generator, cfg: SuiteConfig) -> Optional[_Draft]:
     namer = _Namer()
     long = cfg.split == "long_horizon"
-    fridge_size = (rng.uniform(0.46, 0.58) if long else rng.uniform(0.40, 0.54), rng.uniform(0.38, 0.46),
+    fridge_size = (rng.uniform(0.46, 0.58) if long else rng.uniform(0.36, 0.54), rng.uniform(0.36, 0.46),
                    rng.uniform(0.36, 0.46))
     door_open = not cfg.complex and rng.random() > 0.35
     layout = _layout(rng, namer, fridge_size, door_open)
@@ -414,7 +414,7 @@ def _sample_containment(rng: np.random.Generator, cfg: SuiteConfig) -> Optional[
         n_obstacles = int(rng.choice([0, 0, 1, 2])) if not long else int(rng.choice([0, 0, 1]))
     if not _fridge_obstacles(rng, layout, namer, n_obstacles, big=cfg.complex):
         return None
-    radii = [rng.uniform(0.042, 0.062) if long else rng.uniform(0.045, 0.085) for _ in range(n)]
+    radii = [rng.uniform(0.042, 0.062) if long else rng.uniform(0.045, 0.09) for _ in range(n)]
     heights = [rng.uniform(0.75, 1.0) for _ in range(n)]
     yaws = [float(rng.uniform(0, math.pi)) for _ in range(n)]
     names = [namer("bowl") for _ in range(n)]
