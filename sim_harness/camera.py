@@ -35,6 +35,7 @@ class Camera:
     projection_matrix: tuple[float, ...]  # pybullet, column-major 16
     intrinsics: np.ndarray  # (3, 3) K
     world_from_camera: np.ndarray  # (4, 4), OpenCV camera frame
+    camera_from_world: np.ndarray  # (4, 4), its inverse
 
     @staticmethod
     def from_spec(spec: CameraSpec, width: int, height: int) -> "Camera":
@@ -47,12 +48,8 @@ class Camera:
         return Camera(
             width=width, height=height, fov_deg=spec.fov_deg, near=spec.near, far=spec.far,
             eye=np.asarray(spec.eye, dtype=np.float64), view_matrix=tuple(view), projection_matrix=tuple(proj),
-            intrinsics=k, world_from_camera=np.linalg.inv(camera_from_world),
+            intrinsics=k, world_from_camera=np.linalg.inv(camera_from_world), camera_from_world=camera_from_world,
         )
-
-    @property
-    def camera_from_world(self) -> np.ndarray:
-        return np.linalg.inv(self.world_from_camera)
 
     def depth_from_zbuffer(self, zbuffer: np.ndarray) -> np.ndarray:
         z = np.asarray(zbuffer, dtype=np.float64)

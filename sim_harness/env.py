@@ -108,11 +108,13 @@ class KitchenEnv:
         self._client = p.connect(p.DIRECT)
         self._bodies: dict[str, int] = {}
         self._names: dict[int, str] = {}
+        self._scenery: Optional[int] = None  # the backsplash: unnamed, but solid
         self._build()
         self._poses = {o.name: tuple(o.pose) for o in self.scene.objects}
         self._doors = {o.name: o.door.angle for o in self.scene.objects if o.door is not None}
         self._hands: list[Optional[str]] = [None] * self.n_arms
         self._parents: dict[str, Optional[str]] = {o.name: o.parent for o in self.scene.objects}
+        self._aabbs: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # per pose; dropped when a pose changes
         self._sample_points = {o.name: self._footprint_points(o) for o in self.scene.objects if o.movable}
 
     # -- lifecycle ---------------------------------------------------------------------------------------------
@@ -127,7 +129,7 @@ class KitchenEnv:
                                   physicsClientId=self._client)
 
             if self.scene.scenery:
-                load("scenery", scenery_urdf(self.scene.scenery), (0.0, 0.0, 0.0, 0.0))
+                self._scenery = load("scenery", scenery_urdf(self.scene.scenery), (0.0, 0.0, 0.0, 0.0))
             for spec in self.scene.objects:
                 uid = load(spec.name, object_urdf(spec), spec.pose)
                 self._bodies[spec.name] = uid
@@ -211,10 +213,12 @@ class KitchenEnv:
 
     def _set_pose(self, name: str, pose: tuple[float, float, float, float]) -> None:
         self._poses[name] = tuple(float(v) for v in pose)
+        self._aabbs.pop(name, None)
         p.resetBasePositionAndOrientation(self._bodies[name], pose[:3], _quat(pose[3]), physicsClientId=self._client)
 
     def _set_door(self, name: str, angle: float) -> None:
         self._doors[name] = float(angle)
+        self._aabbs.pop(name, None)
         p.resetJointState(self._bodies[name], 0, angle, physicsClientId=self._client)
 
     def carried_by(self, name: str) -> list[str]:
@@ -231,10 +235,13 @@ class KitchenEnv:
 
     def aabb(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """Exact world AABB of the body's collision shapes, all links (pybullet's own AABBs are padded)."""
-        spec = self._specs[name]
-        door_frame = self._door_frame(name) if spec.door is not None else None
-        lo, hi = bounds_of(spec, self._poses[name], door_frame)
-        return np.asarray(lo), np.asarray(hi)
+        cached = self._aabbs.get(name)
+        if cached is None:
+            spec = self._specs[name]
+            door_frame = self._door_frame(name) if spec.door is not None else None
+            lo, hi = bounds_of(spec, self._poses[name], door_frame)
+            cached = self._aabbs[name] = (np.asarray(lo), np.asarray(hi))
+        return cached[0].copy(), cached[1].copy()
 
     def interior_bounds(self, name: str) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """World box of a container's interior (for disks, the box around the disk)."""
@@ -543,6 +550,8 @@ class KitchenEnv:
             for other in others:
                 if self._penetration(n, other) is not None:
                     return StepResult(False, f"collision with {other}")
+            if self._scenery is not None and self._penetration_uid(n, self._scenery) is not None:
+                return StepResult(False, "collision with the wall")
         if support != target and not self.inside(name, target):
             return StepResult(False, f"{name} would land on {support}, not on or inside {target}")
         for fridge, spec in self._specs.items():
@@ -581,8 +590,7 @@ class KitchenEnv:
         z_rest = float(zs[top])
         support = self._names.get(hits[top][0])
         if support is None or not self._specs[support].supports:
-            what = support or "the floor"
-            return StepResult(False, f"{name} cannot rest on {what}")
+            return StepResult(False, f"{name} cannot rest on {support or 'the wall'}")
         resting = pts[zs >= z_rest - 0.003]
         lo, hi = resting.min(axis=0), resting.max(axis=0)
         if not (lo[0] - 0.005 <= x <= hi[0] + 0.005 and lo[1] - 0.005 <= y <= hi[1] + 0.005):
@@ -599,8 +607,12 @@ class KitchenEnv:
         return min(q[8] for q in pts) if pts else None
 
     def _penetration(self, a: str, b: str, link: Optional[int] = None) -> Optional[float]:
+        return self._penetration_uid(a, self._bodies[b], link)
+
+    def _penetration_uid(self, a: str, b: int, link: Optional[int] = None) -> Optional[float]:
+        """The depth by which body ``a`` (or one of its links) interpenetrates body ``b``, if beyond tolerance."""
         kwargs = {} if link is None else {"linkIndexA": link}
-        pts = p.getClosestPoints(self._bodies[a], self._bodies[b], 0.0, physicsClientId=self._client, **kwargs)
+        pts = p.getClosestPoints(self._bodies[a], b, 0.0, physicsClientId=self._client, **kwargs)
         if not pts:
             return None
         depth = min(q[8] for q in pts)
