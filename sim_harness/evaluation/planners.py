@@ -119,7 +119,7 @@ class EpisodePlanner(ABC):
 PLANNERS: dict[str, type[EpisodePlanner]] = {}
 
 # Modules that register harness-side planners; imported on first lookup so that listing them stays cheap.
-PLANNER_MODULES: tuple[str, ...] = ("sim_harness.evaluation.planners",)
+PLANNER_MODULES: tuple[str, ...] = ("sim_harness.evaluation.planners", "sim_harness.baselines")
 
 
 def register_planner(kind: str) -> Callable[[type[EpisodePlanner]], type[EpisodePlanner]]:
