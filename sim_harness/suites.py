@@ -1,7 +1,8 @@
 """The task suites: each instance is a deterministic function of (suite, index, seed).
 
 An instance's scene is drawn from ``numpy.random.SeedSequence((family, split, seed, index, attempt))``; different
-splits therefore draw from disjoint seed streams. Every draw is checked by the expert planner and redrawn (next
+splits therefore draw from disjoint seed streams. A sorting instance's capacity regime is drawn once, from
+``SeedSequence((family, split, seed, index))``, before any redraw. Every draw is checked by the expert planner and redrawn (next
 ``attempt``) until it is solvable and has the properties its suite asks for, so only solvable instances exist
 (as in the seed). Counts follow the seed's appendix A.4.
 """
@@ -118,11 +119,14 @@ def make_instance(suite: str, index: int, seed: int = 0) -> TaskInstance:
     from .expert import ExpertPlanner, NoPlanFound  # the expert needs the environment, which needs this module
 
     expert = ExpertPlanner()
+    base = (_FAMILY_CODE[cfg.family], _SPLIT_CODE[cfg.split], seed, index)
+    # The capacity regime is drawn once per instance, before any redraw, so redraws cannot skew the 50:50 mix.
+    regime: Optional[SortingRegime] = None
+    if cfg.family != "containment":
+        regime = "one_valid" if np.random.default_rng(np.random.SeedSequence(base)).random() < 0.5 else "both_valid"
     for attempt in range(MAX_ATTEMPTS):
-        rng = np.random.default_rng(
-            np.random.SeedSequence((_FAMILY_CODE[cfg.family], _SPLIT_CODE[cfg.split], seed, index, attempt))
-        )
-        draft = _SAMPLERS[cfg.family](rng, cfg)
+        rng = np.random.default_rng(np.random.SeedSequence(base + (attempt,)))
+        draft = _SAMPLERS[cfg.family](rng, cfg, regime)
         if draft is None:
             continue
         instance = TaskInstance(
@@ -399,7 +403,7 @@ def _fridge_obstacles(rng: np.random.Generator, layout: _Layout, namer: _Namer, 
     return True
 
 
-def _sample_containment(rng: np.random.Generator, cfg: SuiteConfig) -> Optional[_Draft]:
+def _sample_containment(rng: np.random.Generator, cfg: SuiteConfig, regime: None = None) -> Optional[_Draft]:
     namer = _Namer()
     long = cfg.split == "long_horizon"
     fridge_size = (rng.uniform(0.46, 0.58) if long else rng.uniform(0.36, 0.54), rng.uniform(0.36, 0.46),
@@ -476,13 +480,13 @@ def _capacities(rng: np.random.Generator, by_type: list[list[ObjectSpec]], regim
     return small, max(_disk_needed(big) * rng.uniform(1.03, 1.15), small + 0.02)
 
 
-def _sample_sorting(rng: np.random.Generator, cfg: SuiteConfig, store: bool = False) -> Optional[_Draft]:
+def _sample_sorting(rng: np.random.Generator, cfg: SuiteConfig, regime: SortingRegime, store: bool = False
+                   ) -> Optional[_Draft]:
     namer = _Namer()
     long = cfg.split == "long_horizon"
     n = int(rng.integers(cfg.n_objects[0], cfg.n_objects[1] + 1))
     n_a = int(rng.integers(1, n))
     types = [str(t) for t in rng.choice(FOOD_TYPES, 2, replace=False)]
-    regime: SortingRegime = "one_valid" if rng.random() < 0.5 else "both_valid"
     items = [_food_spec(rng, namer(types[0] if k < n_a else types[1]), types[0] if k < n_a else types[1])
              for k in range(n)]
     radii = _capacities(rng, [items[:n_a], items[n_a:]], regime)
@@ -539,11 +543,11 @@ def _sample_sorting(rng: np.random.Generator, cfg: SuiteConfig, store: bool = Fa
     return _Draft(goal, layout.spec([]), regime)
 
 
-def _sample_storing(rng: np.random.Generator, cfg: SuiteConfig) -> Optional[_Draft]:
-    return _sample_sorting(rng, cfg, store=True)
+def _sample_storing(rng: np.random.Generator, cfg: SuiteConfig, regime: SortingRegime) -> Optional[_Draft]:
+    return _sample_sorting(rng, cfg, regime, store=True)
 
 
-_SAMPLERS: dict[str, Callable[[np.random.Generator, SuiteConfig], Optional[_Draft]]] = {
+_SAMPLERS: dict[str, Callable[[np.random.Generator, SuiteConfig, Optional[SortingRegime]], Optional[_Draft]]] = {
     "containment": _sample_containment,
     "sorting": _sample_sorting,
     "storing_leftovers": _sample_storing,
