@@ -148,7 +148,7 @@ def outside_model_share(checkpoint: Path, tokens: int, repeats: int) -> dict:
         "max_new_tokens": tokens,
     }
     config = ServerConfig(checkpoints=[CheckpointSpec.parse(str(checkpoint))], request_timeout_s=600)
-    shares, walls, model_ms, preprocess, completion = [], [], [], [], []
+    shares, walls, model_ms, preprocess, http, completion = [], [], [], [], [], []
     with BackgroundServer(config) as server, httpx.Client(base_url=server.url, timeout=600) as client:
         deadline = time.monotonic() + 120
         while client.get("/ready").status_code != 200:
@@ -167,13 +167,17 @@ def outside_model_share(checkpoint: Path, tokens: int, repeats: int) -> dict:
             walls.append(wall)
             model_ms.append(inside * 1e3)
             preprocess.append(plan["timing"]["preprocess_ms"])
+            http.append(wall * 1e3 - plan["timing"]["total_ms"])
             completion.append(plan["usage"]["completion_tokens"])
     share = statistics.median(shares)
     return {
         "plan_tokens": statistics.median(completion),
         "plan_wall_ms": round(statistics.median(walls) * 1e3, 1),
         "plan_model_ms": round(statistics.median(model_ms), 1),
+        # image decode + prompt + chat template + tokenisation + image preprocessing (server-side)
         "plan_preprocess_ms": round(statistics.median(preprocess), 2),
+        # client encode, HTTP, JSON parse and validation, response serialisation (outside the server's timer)
+        "plan_http_json_ms": round(statistics.median(http), 2),
         "plan_outside_model_ms": round((statistics.median(walls) * 1e3 - statistics.median(model_ms)), 2),
         "outside_model_share": round(share, 4),
     }
@@ -185,7 +189,12 @@ def main() -> None:
     parser.add_argument("--tokens", type=int, default=200, help="new tokens for the decode-speed comparison")
     parser.add_argument("--plan-tokens", type=int, default=300, help="new tokens of the /plan call")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads (default: torch's, one per core). 1 is as fast for the tiny "
+                             "model and far less hurt by other processes on a busy machine")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     bundle = load_planner_model(args.checkpoint)
     decoder = Decoder(bundle)

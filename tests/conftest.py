@@ -1,4 +1,4 @@
-"""Shared fixtures.
+"""Shared test set-up.
 
 ``tiny_checkpoint``: a tiny, untrained Qwen3-VL planner checkpoint (planner.tiny with configs/tiny-qwen3vl.json,
 seed 0) built once per test session into a temporary folder, in about a second. Its layout is a real checkpoint's:
@@ -7,9 +7,15 @@ seed 0) built once per test session into a temporary folder, in about a second. 
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+# One OpenMP thread per process for the whole suite. The tiny models run no faster on two threads, and on a
+# shared 2-core machine a two-thread torch op waits for a busy core at every parallel region (measured: a
+# decode-step attention 0.04 ms with one thread, 12 ms with two while other jobs run). Set before torch loads.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture(scope="session")
