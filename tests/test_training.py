@@ -271,6 +271,7 @@ def test_only_lora_the_new_token_rows_and_f_phi_train(trainee, training_data, ta
 
 def test_stage2_alignment_loss_falls_over_30_steps(tiny_checkpoint, training_data, targets, tmp_path):
     config = TrainConfig(base_model=str(tiny_checkpoint), out=str(tmp_path))
+    torch.manual_seed(0)  # the new LoRA weights
     trainee = load_trainee(config, resolve_base(str(tiny_checkpoint), K), start_from=None,
                            device=torch.device("cpu"), dtype=torch.float32)
     example = max(load_examples(training_data["always"], prompt_style="apivot", k=K),
@@ -278,7 +279,7 @@ def test_stage2_alignment_loss_falls_over_30_steps(tiny_checkpoint, training_dat
     batch = Collator(trainee.processor, trainee.vt_ids, k=K, prompt_style="apivot", visual_target=targets)([example])
     module = CurriculumModel(trainee.qwen, trainee.f_phi, trainee.vt_ids, K).train()
     params = [p for p in trainee.model.parameters() if p.requires_grad] + list(trainee.f_phi.parameters())
-    optimizer = torch.optim.AdamW(params, lr=3e-3)
+    optimizer = torch.optim.AdamW(params, lr=1e-3)
     losses = []
     for _ in range(30):
         parts = module(batch, inject=False, align=True)
@@ -287,7 +288,8 @@ def test_stage2_alignment_loss_falls_over_30_steps(tiny_checkpoint, training_dat
         optimizer.zero_grad(set_to_none=True)
         losses.append(float(parts["l_vis"].detach()))
     assert all(math.isfinite(x) for x in losses)
-    assert losses[-1] < 0.5 * losses[0], losses
+    assert losses[-1] < 0.65 * losses[0], losses
+    assert sum(b < a for a, b in zip(losses, losses[1:])) >= 27, losses  # it falls, step by step
     # The loss is 1 - cos in fp32 at the pads, nothing else.
     with torch.no_grad():
         hidden = trainee.qwen.model(**{k: batch[k] for k in ("input_ids", "attention_mask", "mm_token_type_ids",

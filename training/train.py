@@ -17,6 +17,7 @@ micro-batch of examples, gradients are averaged across processes once per optimi
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -121,6 +122,7 @@ def run_curriculum(
 
     if accelerator.is_main_process:
         _check_or_write_run_config(layout, config)
+        _remove_leftovers(layout, [(i, s) for i, s in enumerate(config.stages, start=1)])
     base = resolve_base(config.base_model, config.num_latent_tokens)
     if accelerator.is_main_process:
         _copy_local_base(layout, base, config)
@@ -178,6 +180,9 @@ def train_stage(
     main = accelerator.is_main_process
     log.info("stage %d (%s): from %s", index, stage.name, start_from or base.model_ref)
 
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
     # ---- model, data, visual targets -----------------------------------------------------------------------------
     torch.manual_seed(config.seed + index)  # new LoRA / f_phi weights
     trainee = load_trainee(config, base, start_from=start_from, device=device, dtype=dtype)
@@ -224,6 +229,8 @@ def train_stage(
         len(examples), batch_size=optim.batch_size, world=world, rank=accelerator.process_index,
         seed=config.seed + 1000 * index, count=total_steps * optim.grad_accum,
     )
+    if config.num_workers:
+        os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")  # the workers are forked after the tokenizer ran
     loader = DataLoader(
         MicroBatches(examples, schedule[step * optim.grad_accum :]),
         batch_size=None, collate_fn=collator, num_workers=config.num_workers,
@@ -266,6 +273,8 @@ def train_stage(
                 "tokens": int(tokens[0]), "supervised_tokens": int(tokens[1]), "step_s": elapsed,
                 "tokens_per_s": float(tokens[0]) / elapsed, "time": time.time(),
             }
+            if device.type == "cuda":
+                record["max_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
             if not trains_f_phi:
                 record["l_vis"] = None  # not computed: f_phi is not part of this stage
             if metrics is not None:
@@ -297,6 +306,11 @@ def train_stage(
         summary = stage_summary(read_metrics(layout.metrics_file), stage.name)
         log.info("stage %d (%s) finished: %s", index, stage.name, json.dumps(summary))
     accelerator.wait_for_everyone()
+    accelerator.free_memory()  # the accelerator holds the prepared model; the next stage loads its own
+    del module, trainee, optimizer
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
     return result
 
 
@@ -386,6 +400,17 @@ def _visual_targets(config: TrainConfig, trainee: Trainee, examples, accelerator
 
 def _to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def _remove_leftovers(layout: RunLayout, stages) -> None:
+    """Temp folders of an interrupted save, and resume states of stages that finished before they were removed."""
+    folder = layout.run / "stages"
+    if folder.is_dir():
+        for path in folder.glob(".*.tmp*"):
+            shutil.rmtree(path, ignore_errors=True)
+    for index, stage in stages:
+        if layout.stage_dir(index, stage).is_dir():
+            shutil.rmtree(layout.resume_dir(index, stage), ignore_errors=True)
 
 
 def _check_or_write_run_config(layout: RunLayout, config: TrainConfig) -> None:
