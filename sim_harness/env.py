@@ -33,7 +33,6 @@ from PIL import Image
 
 from planner.task_language import Fact, Goal, category
 
-from . import geometry
 from .assets import object_urdf, scenery_urdf
 from .camera import Camera
 from .geometry import Box2D, Footprint, Region

@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
-import numpy as np
 from apivot_client.models import Action
 
 from planner.task_language import category

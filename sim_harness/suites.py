@@ -16,7 +16,7 @@ from typing import Callable, Literal, Optional
 import numpy as np
 from apivot_client.models import Action
 
-from planner.task_language import Family, Goal, category
+from planner.task_language import Family, Goal
 
 from . import geometry
 from .geometry import Footprint, Region
@@ -227,9 +227,8 @@ class _Layout:
     def top(self) -> float:
         return self.counter.pose[2]
 
-    def spec(self, extra: list[ObjectSpec]) -> SceneSpec:
-        return SceneSpec(tuple([self.counter, self.fridge] + self.objects + extra), self.camera, self.anchors,
-                         self.scenery)
+    def spec(self) -> SceneSpec:
+        return SceneSpec(tuple([self.counter, self.fridge] + self.objects), self.camera, self.anchors, self.scenery)
 
 
 def _layout(rng: np.random.Generator, namer: _Namer, fridge_size: tuple[float, float, float], door_open: bool,
@@ -449,7 +448,7 @@ def _sample_containment(rng: np.random.Generator, cfg: SuiteConfig, regime: None
     if not _add_distractors(rng, layout, namer, int(rng.integers(0, 3))):
         return None
     goal = Goal("containment", tuple(goal_bowls), region=layout.fridge.name)
-    return _Draft(goal, layout.spec([]))
+    return _Draft(goal, layout.spec())
 
 
 def _disk_needed(items: list[ObjectSpec]) -> float:
@@ -540,7 +539,7 @@ def _sample_sorting(rng: np.random.Generator, cfg: SuiteConfig, regime: SortingR
     containers = tuple(b.name for b in braisers)
     family = "storing_leftovers" if store else "sorting"
     goal = Goal(family, tuple(foods), containers, region=layout.fridge.name if store else None)
-    return _Draft(goal, layout.spec([]), regime)
+    return _Draft(goal, layout.spec(), regime)
 
 
 def _sample_storing(rng: np.random.Generator, cfg: SuiteConfig, regime: SortingRegime) -> Optional[_Draft]:
