@@ -18,7 +18,7 @@ from training.data import DataError, load_examples
 from training.model import CurriculumModel, load_trainee, resolve_base, visual_alignment_loss
 from training.targets import build_visual_targets, cache_file, encoder_fingerprint
 
-from test_training_common import ROOT, one_torch_thread, tiny_config, training_data  # noqa: F401 (fixtures)
+from test_training_common import ROOT, tiny_config, training_data  # noqa: F401 (fixtures)
 
 K = 16
 

@@ -8,7 +8,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,15 +35,6 @@ def training_data(tmp_path_factory) -> dict[str, Path]:
     return folders
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """On a shared 2-core machine one thread is several times faster than two fighting for a core."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny_config(base: Path, out: Path, data: dict[str, Path], **overrides):
     """The seed's curriculum on the tiny model, 2 optimizer steps of one example per stage."""
     from training.config import StageConfig, TrainConfig
@@ -70,11 +60,6 @@ def trained_run(tiny_checkpoint, training_data, tmp_path_factory) -> Path:
     """A finished three-stage run of the tiny model: the run folder, itself the final checkpoint."""
     from training.train import run_curriculum
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        out = tmp_path_factory.mktemp("runs") / "apivot-test"
-        assert run_curriculum(tiny_config(tiny_checkpoint, out, training_data), progress=False) == out
-    finally:
-        torch.set_num_threads(before)
+    out = tmp_path_factory.mktemp("runs") / "apivot-test"
+    assert run_curriculum(tiny_config(tiny_checkpoint, out, training_data), progress=False) == out
     return out

@@ -31,7 +31,6 @@ from training.train import TrainingError, micro_batch_schedule, run_curriculum
 from test_server_common import serve
 from test_training_common import (  # noqa: F401 (fixtures)
     ROOT,
-    one_torch_thread,
     run_cli,
     tiny_config,
     trained_run,

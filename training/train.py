@@ -129,21 +129,26 @@ def run_curriculum(
     accelerator.wait_for_everyone()
     base = _run_base(layout, base, config)
 
+    # Every dataset a stage will train on is read and checked now, so a bad one fails before hours of training.
+    to_train = [(i, s) for i, s in stages if (only_stage is None or i == only_stage) and not layout.stage_dir(i, s).is_dir()]
+    examples = {i: load_examples(config.stage_data(s), prompt_style=config.prompt_style, k=config.num_latent_tokens)
+                for i, s in to_train}
+
     metrics = MetricsLog(layout.metrics_file, layout.run / "tensorboard") if accelerator.is_main_process else None
     previous: Optional[Path] = None  # the finished result the next stage starts from
     try:
         for index, stage in stages:
             result = layout.stage_dir(index, stage)
-            if only_stage is None or index == only_stage:
-                if result.is_dir():
-                    log.info("stage %d (%s) is already finished: %s", index, stage.name, result)
-                elif previous is not None and not previous.is_dir():
+            if index in examples:
+                if previous is not None and not previous.is_dir():
                     raise TrainingError(
                         f"stage {index} ({stage.name}) starts from {previous}, which is not trained yet; run that "
                         "stage first, or skip it with --skip-stage"
                     )
-                else:
-                    train_stage(config, index, stage, base, previous, layout, accelerator, metrics, progress)
+                train_stage(config, index, stage, examples[index], base, previous, layout, accelerator, metrics,
+                            progress)
+            elif only_stage is None or index == only_stage:
+                log.info("stage %d (%s) is already finished: %s", index, stage.name, result)
             previous = result
     finally:
         if metrics is not None:
@@ -167,6 +172,7 @@ def train_stage(
     config: TrainConfig,
     index: int,
     stage: StageConfig,
+    examples: list[TrainingExample],
     base: BaseSource,
     start_from: Optional[Path],
     layout: RunLayout,
@@ -186,7 +192,6 @@ def train_stage(
     # ---- model, data, visual targets -----------------------------------------------------------------------------
     torch.manual_seed(config.seed + index)  # new LoRA / f_phi weights
     trainee = load_trainee(config, base, start_from=start_from, device=device, dtype=dtype)
-    examples = load_examples(config.stage_data(stage), prompt_style=config.prompt_style, k=k)
     visual_targets = None
     if stage.needs_visual_targets:
         visual_targets = _visual_targets(config, trainee, examples, accelerator)
