@@ -4,14 +4,16 @@ Each variant is a real ``run_curriculum`` run of one stage for --steps optimizer
 same base; tokens/s = sequence tokens (prompt with its image tokens + assistant turn, padding excluded) per second
 of optimizer steps, the first step (warm-up) left out.
 
-1. ``train_tokens_per_s``: the tiny config as written (Stage 2, generation: CE + lambda_vis * L_vis, f_phi trains).
+1. ``train_tokens_per_s``: the tiny config as written (Stage 2, generation: CE + lambda_vis * L_vis, f_phi trains;
+   batch 1 x accumulation 4).
 2. The same without the visual loss (lambda_vis 0, f_phi frozen): what the alignment costs.
-3. The same examples per step as batch 1 x accumulation 4 vs batch 4 x accumulation 1: what batching buys on CPU.
+3. The same 4 examples per step as one padded batch of 4 (batch 4 x accumulation 1): what batching does on CPU.
 
+The variants take turns for --repeats rounds and each keeps its best round, so a busy machine slows them alike.
 Last line: one JSON object with ``train_tokens_per_s``, ``visual_loss_cost_ratio`` (without / with) and
-``batch4_vs_batch1`` (batch 4 tokens/s over batch 1 tokens/s), and the figures they come from.
+``padded_batch4_vs_config`` (batch 4 x 1 tokens/s over the config's), and the figures they come from.
 
-    python bench/train_throughput.py [--data DIR] [--steps 6] [--threads N]
+    python bench/train_throughput.py [--data DIR] [--steps 6] [--repeats 2] [--threads N]
 
 Without --data, a small dataset is generated first (one simulated containment demonstration, the always variant).
 """
@@ -62,6 +64,7 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=ROOT / "configs" / "tiny.toml")
     parser.add_argument("--data", type=Path, default=None, help="an apivot dataset folder (default: generate one)")
     parser.add_argument("--steps", type=int, default=6, help="optimizer steps per variant (the first is not timed)")
+    parser.add_argument("--repeats", type=int, default=2, help="rounds; each variant keeps its best")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args()
     if args.threads:
@@ -75,26 +78,26 @@ def main() -> None:
         optim = config.optim
         print(f"config {args.config.name}: batch {optim.batch_size} x accumulation {optim.grad_accum}, "
               f"{args.steps} steps per variant on {data}", flush=True)
-        with_vis = throughput(config, tmp / "with-vis", batch_size=optim.batch_size, grad_accum=optim.grad_accum,
-                              lambda_vis=5.0)
-        print(f"tiny config, lambda_vis 5: {with_vis}", flush=True)
-        without_vis = throughput(config, tmp / "no-vis", batch_size=optim.batch_size, grad_accum=optim.grad_accum,
-                                 lambda_vis=0.0)
-        print(f"tiny config, lambda_vis 0: {without_vis}", flush=True)
-        batch1 = throughput(config, tmp / "b1", batch_size=1, grad_accum=4, lambda_vis=5.0)
-        print(f"batch 1 x 4: {batch1}", flush=True)
-        batch4 = throughput(config, tmp / "b4", batch_size=4, grad_accum=1, lambda_vis=5.0)
-        print(f"batch 4 x 1: {batch4}", flush=True)
+        variants = {
+            "tiny_config": dict(batch_size=optim.batch_size, grad_accum=optim.grad_accum, lambda_vis=5.0),
+            "no_visual_loss": dict(batch_size=optim.batch_size, grad_accum=optim.grad_accum, lambda_vis=0.0),
+            "padded_batch4": dict(batch_size=4, grad_accum=1, lambda_vis=5.0),
+        }
+        best: dict[str, dict] = {}
+        for round_ in range(args.repeats):
+            for name, settings in variants.items():
+                result = throughput(config, tmp / f"{name}-{round_}", **settings)
+                print(f"round {round_ + 1}, {name} {settings}: {result}", flush=True)
+                if name not in best or result["tokens_per_s"] > best[name]["tokens_per_s"]:
+                    best[name] = result
 
     figures = {
-        "train_tokens_per_s": with_vis["tokens_per_s"],
-        "visual_loss_cost_ratio": round(without_vis["tokens_per_s"] / with_vis["tokens_per_s"], 3),
-        "batch4_vs_batch1": round(batch4["tokens_per_s"] / batch1["tokens_per_s"], 3),
-        "tiny_config": with_vis,
-        "no_visual_loss": without_vis,
-        "batch1_x4": batch1,
-        "batch4_x1": batch4,
+        "train_tokens_per_s": best["tiny_config"]["tokens_per_s"],
+        "visual_loss_cost_ratio": round(best["no_visual_loss"]["tokens_per_s"] / best["tiny_config"]["tokens_per_s"], 3),
+        "padded_batch4_vs_config": round(best["padded_batch4"]["tokens_per_s"] / best["tiny_config"]["tokens_per_s"], 3),
+        **best,
         "steps_timed": args.steps - 1,
+        "repeats": args.repeats,
         "device": "cuda" if torch.cuda.is_available() else "cpu",
         "torch_threads": torch.get_num_threads(),
     }

@@ -45,7 +45,7 @@ def _config(config: Path, data, out, max_steps, base_model):
 def curriculum(
     config: ConfigOpt,
     stage: Annotated[Optional[int], typer.Option(help="Train only this stage (1-based); it starts from the previous enabled stage's result.")] = None,
-    skip_stage: Annotated[Optional[List[int]], typer.Option(help="Leave this stage out (repeatable): the ablations of appendix C.2.")] = None,
+    skip_stage: Annotated[Optional[List[int]], typer.Option(help="Leave this stage out (repeatable): the seed's training-stage ablation.")] = None,
     data: DataOpt = None,
     out: OutOpt = None,
     max_steps: MaxStepsOpt = None,

@@ -1,8 +1,8 @@
 """The training run's settings: one TOML file (``configs/NAME.toml``) read into these models, field for field.
 
-Every key has the seed's value as its default (§3.3, appendix B.2), so a config only states what differs; unknown
-keys are errors that name the key. Relative paths are relative to the working directory (the repository root), as
-every command in this repository is run from there. ``--data``, ``--out``, ``--max-steps`` and ``--base-model`` on
+Every key has the seed's value as its default (§3.3 and appendix B, "Training and Compute"), so a config only
+states what differs; unknown keys are errors that name the key. Relative paths are relative to the working
+directory (the repository root), as every command in this repository is run from there. ``--data``, ``--out``, ``--max-steps`` and ``--base-model`` on
 the command line override the file (``apply_overrides``).
 """
 
@@ -79,7 +79,7 @@ class StageConfig(_Section):
 
 
 def seed_curriculum() -> list[StageConfig]:
-    """The seed's three stages (§3.3, appendix B.2)."""
+    """The seed's three stages (§3.3, appendix B "Training and Compute")."""
     return [
         StageConfig(name="comprehension", inject_targets=True, lambda_vis=0.0),
         StageConfig(name="generation", lambda_vis=5.0),

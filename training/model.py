@@ -1,7 +1,7 @@
 """The model being trained: the base Qwen3-VL with LoRA (or a full language-model fine-tune), the new token rows,
 f_phi, Stage 1's ground-truth injection, and the stage result folders in the checkpoint format of planner.manifest.
 
-What trains (seed appendix B.2):
+What trains (seed appendix B, "Training and Compute"):
 - LoRA (r 16, alpha 32) on the language model's q/k/v/o/gate/up/down projections only; the vision tower stays frozen,
   since Z_gt is its own output;
 - the rows of the three visual-thought tokens in ``embed_tokens`` and in the untied ``lm_head`` (PEFT
