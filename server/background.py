@@ -32,7 +32,9 @@ class BackgroundServer:
         return f"http://{host}:{port}"
 
     def start(self) -> "BackgroundServer":
-        self._socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        # proto=IPPROTO_TCP, as getaddrinfo gives it: asyncio sets TCP_NODELAY on accepted connections only when the
+        # listening socket says TCP, and without it each response waits ~40 ms for the client's delayed ACK.
+        self._socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._socket.bind((self.config.host, 0))
         self._server = uvicorn.Server(
