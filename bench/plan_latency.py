@@ -6,17 +6,21 @@
    suppressed (the runtime never samples visual-thought pads/ends or image tokens; ``suppress_tokens`` does that
    for ``generate``). The two token sequences are checked to be identical. Per-token cost = decode time / decode
    forwards: the runtime feeds each of its N tokens; ``generate`` runs N - 1 forwards after its prefill, timed as
-   t(N) - t(1).
+   t(N) - t(1). Both run on a worker thread, as in the server.
 2. One visual thought (``<|vt_start|>`` + K pads + ``<|vt_end|>`` as one chunk) vs one decode step, both one
    forward through the same warm KV cache, alternated so the context length is the same; best of 60 each.
 3. The share of a ``POST /plan`` call spent outside the model (HTTP, JSON, base64 + PNG decode, prompt building,
    chat template, tokenisation, image preprocessing, parsing): a real server on a free loopback port, a 448 x 448
-   PNG observation (the harness's frame size), a plan of ~300 new tokens. outside = client wall time - (prefill_ms + decode_ms).
+   PNG observation (the harness's frame size), a plan of ~300 new tokens.
+   outside = client wall time - (prefill_ms + decode_ms).
 
 Last line: one JSON object with ``runtime_vs_generate``, ``visual_thought_vs_step``, ``outside_model_share`` and
 the figures they come from. Targets (2 CPU cores): >= 4, <= 2, <= 0.05.
 
-    python bench/plan_latency.py [--checkpoint checkpoints/tiny-random] [--tokens 200] [--repeats 3]
+    python bench/plan_latency.py [--checkpoint checkpoints/tiny-random] [--tokens 200] [--repeats 3] [--threads 1]
+
+On a machine other jobs are using, pass ``--threads 1``: two-thread torch ops wait for the busy core at every
+parallel region and the figures turn to noise; the tiny model is no faster on two threads anyway.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import json
 import statistics
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +65,13 @@ def observation(size: int = 448) -> Image.Image:
     rng = np.random.default_rng(0)
     rgb = np.clip(rgb + rng.integers(-3, 4, rgb.shape), 0, 255).astype(np.uint8)
     return Image.fromarray(rgb)
+
+
+def on_worker_thread(fn, *args):
+    """Run fn on a worker thread, as the server runs every planner (the main thread's OpenMP team stalls on a
+    busy machine: measured 30 ms vs 2.5 ms per decode step, for generate() and the runtime alike)."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(fn, *args).result()
 
 
 def ms(seconds: float) -> float:
@@ -207,11 +219,11 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
         "prompt_tokens": int(batch["input_ids"].shape[1]),
     }
-    figures.update(decode_speed(decoder, batch, args.tokens, args.repeats))
+    figures.update(on_worker_thread(decode_speed, decoder, batch, args.tokens, args.repeats))
     print(f"decode: runtime {figures['runtime_ms_per_token']} ms/token, generate() "
           f"{figures['generate_ms_per_token']} ms/token -> {figures['runtime_vs_generate']}x "
           f"(identical tokens: {figures['same_tokens']})")
-    figures.update(visual_thought_cost(decoder, batch))
+    figures.update(on_worker_thread(visual_thought_cost, decoder, batch))
     print(f"visual thought: {figures['visual_thought_ms']} ms for {figures['visual_thought_tokens']} tokens in one "
           f"forward vs {figures['decode_step_ms']} ms per decode step -> {figures['visual_thought_vs_step']} steps")
     # What the chunk buys over feeding a thought token by token (as generate() would have to):
