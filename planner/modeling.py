@@ -20,7 +20,7 @@ from typing import Optional
 
 import torch
 from tokenizers import AddedToken
-from transformers import AutoTokenizer, GenerationConfig, Qwen3VLForConditionalGeneration, Qwen3VLProcessor
+from transformers import Qwen3VLForConditionalGeneration, Qwen3VLProcessor
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
 from .latent import ProjectionHead, load_projection_head
@@ -146,11 +146,8 @@ def init_visual_thought_rows(model: Qwen3VLForConditionalGeneration, ids: Visual
     vision_start is never a generation target in pretraining, so a fresh vt_start is rarely sampled until trained.
     """
     start_src, end_src = model.config.vision_start_token_id, model.config.vision_end_token_id
-    matrices = [model.get_input_embeddings().weight]
-    head = model.get_output_embeddings().weight
-    if head.data_ptr() != matrices[0].data_ptr() or head.device.type == "meta":
-        matrices.append(head)
-    for weight in matrices:  # [V, d]
+    embed, head = model.get_input_embeddings().weight, model.get_output_embeddings().weight
+    for weight in [embed] if head is embed else [embed, head]:  # [V, d]; a tied head is the same tensor
         weight[ids.start] = weight[start_src]
         weight[ids.end] = weight[end_src]
         weight[ids.pad] = weight[:known_rows].float().mean(dim=0).to(weight.dtype)
@@ -171,10 +168,8 @@ def apply_adapter(model: Qwen3VLForConditionalGeneration, adapter_dir: str, *, m
 
 def stop_token_ids(model: Qwen3VLForConditionalGeneration, tokenizer) -> frozenset[int]:
     """End-of-turn ids: the generation config's eos ids (Qwen: <|im_end|>, <|endoftext|>) and the tokenizer's eos."""
-    ids: set[int] = set()
-    config = model.generation_config if isinstance(model.generation_config, GenerationConfig) else None
-    eos = config.eos_token_id if config is not None else None
-    ids.update(eos if isinstance(eos, (list, tuple)) else [] if eos is None else [eos])
+    eos = getattr(model.generation_config, "eos_token_id", None)
+    ids = set(eos if isinstance(eos, (list, tuple)) else [] if eos is None else [eos])
     if tokenizer.eos_token_id is not None:
         ids.add(tokenizer.eos_token_id)
     if not ids:
@@ -251,8 +246,8 @@ def load_planner_model(
         raise ManifestError(f"{checkpoint_dir}: a model checkpoint needs kind 'model' and a base_model")
     device, dtype = select_device(device, dtype)
     base_ref = resolve_ref(checkpoint_dir, manifest.base_model)
-    processor = load_processor(resolve_ref(checkpoint_dir, manifest.processor or manifest.base_model),
-                               allow_download=allow_download)
+    processor_ref = resolve_ref(checkpoint_dir, manifest.processor or manifest.base_model)
+    processor = load_processor(processor_ref, allow_download=allow_download)
     model = load_base_model(base_ref, device=device, dtype=dtype, allow_download=allow_download)
     check_processor_matches_model(processor, model)
     vt_ids = add_visual_thought_tokens(model, processor.tokenizer, manifest.visual_thought_tokens)

@@ -10,7 +10,6 @@ import pytest
 import torch
 from PIL import Image
 
-from apivot_client.models import SceneObject
 from planner.grammar import VT_END, VT_PAD, VT_START, visual_thought_span
 from planner.manifest import Manifest
 from planner.modeling import (
@@ -20,7 +19,6 @@ from planner.modeling import (
     load_processor,
     visual_thought_token_ids,
 )
-from planner.prompts import build_prompt
 from planner.tiny import (
     CHAT_TEMPLATE,
     QWEN_SPECIAL_TOKENS,
