@@ -225,7 +225,8 @@ class FastDownwardPlanner(Planner):
         from unified_planning.engines import PlanGenerationResultStatus as Status
         from unified_planning.shortcuts import OneshotPlanner
 
-        missing = sorted({n for atoms in goal_formula(goal) for pair in atoms for n in pair} - {o.name for o in request.objects})
+        named = {n for atoms in goal_formula(goal) for pair in atoms for n in pair}
+        missing = sorted(named - {o.name for o in request.objects})
         if missing:
             return [], f"Fast Downward cannot plan: the goal names {', '.join(missing)}, not in the request's objects"
         state = symbolic_state(request, goal)
