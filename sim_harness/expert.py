@@ -74,7 +74,7 @@ class ExpertPlanner:
                 best = solution
         if best is None and any(h is not None for h in env.hands):
             with env.snapshot():  # put everything down first, then plan from there
-                put_down = self._clear(env, [h for h in env.hands if h is not None])
+                put_down = self.clear_to_counter(env, [h for h in env.hands if h is not None])
                 if put_down is not None:
                     rest = self.search(env)
                     best = Solution(put_down + rest.actions, rest.n_prerequisites, 0.0, None, rest.assignment)
@@ -105,7 +105,7 @@ class ExpertPlanner:
         for held in [h for h in env.hands if h is not None]:
             # A held object that is not going anywhere, or a full hand that a door needs, goes onto the counter.
             if held not in to_move or (closed and all(h is not None for h in env.hands)):
-                step = self._clear(env, [held])
+                step = self.clear_to_counter(env, [held])
                 if step is None:
                     return None
                 actions += step
@@ -120,7 +120,7 @@ class ExpertPlanner:
             for region, objs in stage.items():
                 if not objs:
                     continue
-                moves = self._fill(env, region, objs)
+                moves = self.fill_region(env, region, objs)
                 if moves is None:
                     return None
                 plan, cleared = moves
@@ -130,9 +130,9 @@ class ExpertPlanner:
             return None
         return Solution(actions, prerequisites, 0.0, None, dict(assignment))
 
-    # -- geometry ------------------------------------------------------------------------------------------------
+    # -- geometry (public: the VLM-TAMP-style baseline refines its subgoals with these two) ----------------------
 
-    def _fill(self, env: KitchenEnv, region_name: str, objs: list[str]) -> Optional[tuple[list[Action], int]]:
+    def fill_region(self, env: KitchenEnv, region_name: str, objs: list[str]) -> Optional[tuple[list[Action], int]]:
         """Move ``objs`` into the region (clearing obstacles out of it if it must); the env is left after it."""
         region = env.region(region_name)
         footprints = [env.footprint(o) for o in objs]
@@ -144,7 +144,7 @@ class ExpertPlanner:
                 kept = [env.footprint(o) for o in occupants if o not in cleared]
                 for spots in geometry.packings(footprints, region, kept, self.margin):
                     state = env.save_state()
-                    plan = self._clear(env, list(cleared))
+                    plan = self.clear_to_counter(env, list(cleared))
                     if plan is not None:
                         placed = self._place_all(env, region, spots)
                         if placed is not None:
@@ -152,7 +152,8 @@ class ExpertPlanner:
                     env.restore_state(state)
         return None
 
-    def _clear(self, env: KitchenEnv, obstacles: list[str]) -> Optional[list[Action]]:
+    def clear_to_counter(self, env: KitchenEnv, obstacles: list[str]) -> Optional[list[Action]]:
+        """Move each obstacle to a free spot on the counter; None when one has nowhere to go."""
         counter = next(n for n in env.names if env.spec(n).category == "counter")
         actions: list[Action] = []
         for o in obstacles:

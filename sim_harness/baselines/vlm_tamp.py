@@ -6,7 +6,7 @@ observation; its parsed actions are the subgoal sequence: ``open(x)`` (x's door 
 executable actions by the expert's task-and-placement search, privileged as in the seed (the downstream planner
 sees the simulator): a closed door on the way is opened, a full hand is emptied onto the counter, and a place is
 packed together with the later subgoals bound for the same region, clearing obstacles out of it if it must
-(``ExpertPlanner._fill``). Refinement stops at the first subgoal that cannot be made executable, and says why.
+(``ExpertPlanner.fill_region``). Refinement stops at the first subgoal that cannot be made executable, and says why.
 
 The reply is the VLM's own response — its trace, reasoning steps, usage and timing — with the refined actions in
 place of the subgoals, so the token usage in every log is the VLM's.
@@ -78,7 +78,7 @@ def _refine_one(env, subgoals: list[Action], index: int, covered: set[int], expe
     }
     # Pack this object with the later ones bound for the same region (room kept for them); alone if they cannot.
     for group in ([obj, *dict.fromkeys(later.values())], [obj]) if later else ([obj],):
-        moves = expert._fill(env, target, group)
+        moves = expert.fill_region(env, target, group)
         if moves is not None:
             covered.update(j for j, o in later.items() if o in group)
             return steps + moves[0]
@@ -90,7 +90,7 @@ def _free_a_hand(env, expert) -> list[Action]:
     if any(h is None for h in env.hands):
         return []
     held = env.hands[0]
-    put_down = expert._clear(env, [held])
+    put_down = expert.clear_to_counter(env, [held])
     if put_down is None:
         raise Unrefinable(f"no free hand, and no room on the counter to put {held} down")
     return put_down
