@@ -1,16 +1,20 @@
-"""The seed's two planning prompts (appendix D.2), filled from a request.
+"""The seed's two planning prompts (appendix D.2), filled from a request — and read back.
 
 ``apivot`` is the APIVOT planning prompt (a ``<think>`` trace with visual thoughts, then an ``<answer>``);
 ``text`` is the text-only VLM prompt (reasoning, then ``Answer:``). The wording is the seed's, kept verbatim so a
-model trained here and the seed's baselines see the same instructions.
+model trained here and the seed's baselines see the same instructions. ``parse_prompt`` inverts ``build_prompt``
+(the OpenAI-compatible route receives filled prompts), using the same templates so the two directions cannot drift.
 """
 
 from __future__ import annotations
 
+import re
+import string
 from typing import Sequence
 
-from apivot_client.models import PRIMITIVE_OPS, SceneObject
+from apivot_client.models import PRIMITIVE_OPS, PRIMITIVE_SIGNATURES, SceneObject
 
+from .errors import PlanRequestError
 from .grammar import PromptStyle, format_actions_for_prompt
 
 _HEADER = """You are given an input image of a kitchen world scene. Your task is to reason about the image and plan a sequence of actions that accomplishes the following goal:
@@ -117,11 +121,14 @@ def format_objects(objects: Sequence[SceneObject]) -> str:
     return "\n".join(f"{o.name}: [{round(o.point[0])}, {round(o.point[1])}]" for o in objects)
 
 
+CONSTRAINTS_TITLE = "Task Constraints:"
+
+
 def format_constraints(constraints: Sequence[str]) -> str:
     """The prompt's {task_constraints}: a titled list, or a plain statement that there are none."""
     if not constraints:
-        return "Task Constraints:\nnone"
-    return "Task Constraints:\n" + "\n".join(f"- {c}" for c in constraints)
+        return f"{CONSTRAINTS_TITLE}\nnone"
+    return f"{CONSTRAINTS_TITLE}\n" + "\n".join(f"- {c}" for c in constraints)
 
 
 def build_prompt(
@@ -141,3 +148,60 @@ def build_prompt(
         task_constraints=format_constraints(constraints),
         n_arms=n_arms,
     )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Reading a filled prompt back
+
+
+class PromptParseError(PlanRequestError):
+    """Text that is not one of the two templates as ``build_prompt`` fills them."""
+
+
+def _template_pattern(template: str) -> re.Pattern:
+    parts, seen = [], set()
+    for literal, name, _spec, _conversion in string.Formatter().parse(template.strip()):
+        parts.append(re.escape(literal))
+        if name:
+            parts.append(f"(?P={name})" if name in seen else f"(?P<{name}>.*?)")
+            seen.add(name)
+    return re.compile("".join(parts), re.DOTALL)
+
+
+_PROMPT_PATTERNS = {style: _template_pattern(template) for style, template in TEMPLATES.items()}
+_OBJECT_LINE = re.compile(r"^\s*(?P<name>[^:\s]+)\s*:\s*\[\s*(?P<x>[^,\]]+?)\s*,\s*(?P<y>[^,\]]+?)\s*\]\s*$")
+
+
+def parse_prompt(text: str) -> dict:
+    """The request fields (style, goal, objects, constraints, n_arms, actions) of a prompt filled from a template.
+
+    Values come back as text (points, n_arms) for the caller's request model to validate and coerce.
+    """
+    found = [(style, m) for style, p in _PROMPT_PATTERNS.items() if (m := p.fullmatch(text.strip()))]
+    if not found:
+        raise PromptParseError("the text is not one of the seed's planning prompts (planner.prompts)")
+    style, match = found[0]
+    ops = sorted(
+        (match["set_of_actions"].find(sig), op)
+        for op, sig in PRIMITIVE_SIGNATURES.items()
+        if sig in match["set_of_actions"]
+    )
+    objects = []
+    for line in match["object_id_to_points"].splitlines():
+        parsed = _OBJECT_LINE.match(line)
+        if parsed is None:
+            raise PromptParseError(f"object line is not 'name: [x, y]': {line!r}")
+        objects.append({"name": parsed["name"], "point": [parsed["x"], parsed["y"]]})
+    constraints_text = match["task_constraints"].strip()
+    if not constraints_text.startswith(CONSTRAINTS_TITLE):
+        raise PromptParseError(f"the constraints section must start with {CONSTRAINTS_TITLE!r}")
+    body = constraints_text[len(CONSTRAINTS_TITLE) :].strip()
+    constraints = [] if body == "none" else [line.strip().removeprefix("- ").strip() for line in body.splitlines()]
+    return {
+        "style": style,
+        "goal": match["goal"],
+        "objects": objects,
+        "constraints": [c for c in constraints if c],
+        "n_arms": match["n_arms"],
+        "actions": [op for _, op in ops] or None,
+    }

@@ -8,16 +8,14 @@ directions cannot drift. The call then takes exactly the /plan path, and the pla
 
 from __future__ import annotations
 
-import re
-import string
 import time
 from typing import Literal, Optional, Union
 
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from apivot_client.models import PRIMITIVE_SIGNATURES, Mode, PlanRequest
-from planner.prompts import TEMPLATES
+from apivot_client.models import Mode, PlanRequest
+from planner.prompts import PromptParseError, parse_prompt
 
 from .errors import ApiError, error_responses, validation_error
 from .guard import request_state
@@ -109,52 +107,14 @@ class ModelList(BaseModel):
 # -- reading the seed's prompt back into the contract's fields ------------------------------------------------------
 
 
-def _template_pattern(template: str) -> re.Pattern:
-    parts, seen = [], set()
-    for literal, name, _spec, _conversion in string.Formatter().parse(template.strip()):
-        parts.append(re.escape(literal))
-        if name:
-            parts.append(f"(?P={name})" if name in seen else f"(?P<{name}>.*?)")
-            seen.add(name)
-    return re.compile("".join(parts), re.DOTALL)
-
-
-_PROMPT_PATTERNS = {style: _template_pattern(template) for style, template in TEMPLATES.items()}
-_OBJECT_LINE = re.compile(r"^\s*(?P<name>[^:\s]+)\s*:\s*\[\s*(?P<x>[^,\]]+?)\s*,\s*(?P<y>[^,\]]+?)\s*\]\s*$")
-_CONSTRAINTS_TITLE = "Task Constraints:"
-
-
-def _unrecognized(message: str) -> ApiError:
-    return ApiError(422, "unrecognized_prompt", message, field="messages")
-
-
 def read_prompt(text: str) -> dict:
-    """The contract fields (goal, objects, constraints, n_arms, actions) of a prompt filled from either template."""
-    match = next((m for p in _PROMPT_PATTERNS.values() if (m := p.fullmatch(text.strip()))), None)
-    if match is None:
-        raise _unrecognized("the user message is not one of the seed's planning prompts (planner.prompts)")
-    ops = sorted(
-        (match["set_of_actions"].find(sig), op) for op, sig in PRIMITIVE_SIGNATURES.items()
-        if sig in match["set_of_actions"]
-    )
-    objects = []
-    for line in match["object_id_to_points"].splitlines():
-        parsed = _OBJECT_LINE.match(line)
-        if parsed is None:
-            raise _unrecognized(f"object line is not 'name: [x, y]': {line!r}")
-        objects.append({"name": parsed["name"], "point": [parsed["x"], parsed["y"]]})
-    constraints_text = match["task_constraints"].strip()
-    if not constraints_text.startswith(_CONSTRAINTS_TITLE):
-        raise _unrecognized(f"the constraints section must start with {_CONSTRAINTS_TITLE!r}")
-    body = constraints_text[len(_CONSTRAINTS_TITLE) :].strip()
-    constraints = [] if body == "none" else [line.strip().removeprefix("- ").strip() for line in body.splitlines()]
-    return {
-        "goal": match["goal"],
-        "objects": objects,
-        "constraints": [c for c in constraints if c],
-        "n_arms": match["n_arms"],
-        "actions": [op for _, op in ops] or None,
-    }
+    """The contract fields of a prompt filled from either template (planner.prompts.parse_prompt); 422 otherwise."""
+    try:
+        fields = parse_prompt(text)
+    except PromptParseError as exc:
+        raise ApiError(422, "unrecognized_prompt", str(exc), field="messages") from None
+    fields.pop("style")
+    return fields
 
 
 def _prompt_and_image(messages: list[ChatMessage]) -> tuple[str, str]:
