@@ -71,10 +71,30 @@ def resolve_ref(checkpoint_dir: str | Path, ref: str) -> str:
     return str(local) if local.exists() else ref
 
 
+# Files up to this size are hashed whole; a larger file (a multi-GB weight shard of a local 8B base) contributes its
+# size and its first and last WINDOW bytes, so identifying a checkpoint never costs minutes at start-up.
+WHOLE_FILE_LIMIT = 256 << 20
+WINDOW = 8 << 20
+
+
+def _hash_file(digest, path: Path) -> None:
+    size = path.stat().st_size
+    with path.open("rb") as fh:
+        if size <= WHOLE_FILE_LIMIT:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+            return
+        digest.update(f"size:{size}\n".encode())
+        digest.update(fh.read(WINDOW))
+        fh.seek(size - WINDOW)
+        digest.update(fh.read(WINDOW))
+
+
 def content_hash(checkpoint_dir: str | Path) -> str:
     """sha256 over the checkpoint's own files and, for a local base model, that folder's files too.
 
-    A hub base model contributes only its id, since its weights are not ours to hash.
+    A hub base model contributes only its id, since its weights are not ours to hash; files over 256 MiB contribute
+    their size and first and last 8 MiB (see WHOLE_FILE_LIMIT).
     """
     root = Path(checkpoint_dir).resolve()
     digest = hashlib.sha256()
@@ -88,10 +108,12 @@ def content_hash(checkpoint_dir: str | Path) -> str:
             folders.append(resolved)
         elif not resolved.exists():
             digest.update(f"hub:{ref}\n".encode())
+    seen: set[Path] = set()
     for folder in folders:
         for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+            if path.resolve() in seen:  # a base folder inside the checkpoint is hashed once
+                continue
+            seen.add(path.resolve())
             digest.update(str(path.relative_to(folder)).encode() + b"\0")
-            with path.open("rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    digest.update(block)
+            _hash_file(digest, path)
     return digest.hexdigest()[:16]
