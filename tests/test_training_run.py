@@ -201,6 +201,27 @@ def test_text_sft_as_a_full_fine_tune_writes_a_plain_base(tiny_checkpoint, train
     assert load_file(str(final / "base" / "model.safetensors")).keys() == trained.keys()
 
 
+def test_a_base_build_may_train_the_vision_tower_but_no_stage_with_visual_targets(
+    tiny_checkpoint, training_data, tmp_path
+):
+    out = tmp_path / "vision-base"
+    config = tiny_config(
+        tiny_checkpoint, out, training_data, name="vision-base", prompt_style="text", full_finetune=True,
+        train_vision_tower=True,
+        optim={"lr": 1e-3, "batch_size": 1, "grad_accum": 1, "max_steps": 1, "warmup_ratio": 0.0},
+        stages=[StageConfig(name="text_sft", data=str(training_data["text"]))],
+    )
+    run_curriculum(config, progress=False)
+    trained = load_file(str(out / "base" / "model.safetensors"))
+    original = load_file(str(tiny_checkpoint / "base" / "model.safetensors"))
+    assert any(not torch.equal(trained[n], original[n]) for n in original if ".visual." in n)
+    with pytest.raises(ValueError, match="needs full_finetune"):
+        tiny_config(tiny_checkpoint, out, training_data, train_vision_tower=True)
+    with pytest.raises(ValueError, match="cannot train at the same time"):
+        tiny_config(tiny_checkpoint, out, training_data, full_finetune=True, train_vision_tower=True,
+                    stages=[StageConfig(name="generation", data=str(training_data["always"]), lambda_vis=5.0)])
+
+
 def _write_config(path, base, out, data, **extra):
     lines = [f'name = "resume"', f'base_model = "{base}"', f'out = "{out}"', "save_every = 1", "torch_threads = 1",
              *[f"{k} = {json.dumps(v)}" for k, v in extra.items()],

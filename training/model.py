@@ -7,8 +7,9 @@ What trains (seed appendix B, "Training and Compute"):
 - the rows of the three visual-thought tokens in ``embed_tokens`` and in the untied ``lm_head`` (PEFT
   ``trainable_token_indices``: only those rows train and are saved);
 - f_phi, in the stages whose lambda_vis > 0.
-With ``full_finetune`` every language-model weight trains instead (embeddings and lm_head whole), still never the
-vision tower, and the result is a plain base model folder.
+With ``full_finetune`` every language-model weight trains instead (embeddings and lm_head whole), and the result is
+a plain base model folder; only there may ``train_vision_tower`` train the vision tower as well (building a base, the
+role VLM pretraining plays), never in a stage that needs visual targets.
 
 Shapes: B batch, L sequence, d hidden size, V vocabulary rows, N visual thoughts, K pads each, d_E feature size.
 """
@@ -176,6 +177,8 @@ def prepare_trainee(
         model.requires_grad_(False)
         model.model.language_model.requires_grad_(True)
         model.lm_head.requires_grad_(True)
+        if config.train_vision_tower:
+            model.model.visual.requires_grad_(True)
         peft_or_model, qwen = model, model
     else:
         if adapter is not None:
@@ -183,7 +186,8 @@ def prepare_trainee(
         else:
             peft_or_model = get_peft_model(model, lora_config(config, vt_ids))
         qwen = peft_or_model.get_base_model()
-    check_vision_tower_frozen(qwen)
+    if not config.train_vision_tower:
+        check_vision_tower_frozen(qwen)
 
     text, vision = qwen.config.text_config, qwen.config.vision_config
     if f_phi is None:
