@@ -1,15 +1,15 @@
-"""``make demo``: serve a checkpoint on a free loopback port, send the README's sample request through the client,
-print the trace and the parsed actions, stop the server. Exits non-zero on any failure.
+"""``make demo``: serve a checkpoint on a free loopback port, send the README's sample request through the client and
+print the trace and the parsed actions, then run a short closed-loop evaluation against the same server and print
+its results table, and stop the server. Exits non-zero on any failure.
 
-The sample request is ``docs/sample_request.json`` (the README's curl example sends the same file). It is a
-drawn kitchen scene until the harness renders one; ``--write-sample`` regenerates it.
+The sample request is ``docs/sample_request.json`` (the README's curl example sends the same file): the observation
+of containment/id instance 0 as the harness renders it; ``--write-sample`` regenerates it.
 """
 
 from __future__ import annotations
 
 import argparse
 import base64
-import io
 import json
 import socket
 import subprocess
@@ -19,40 +19,25 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "docs" / "sample_request.json"
+SAMPLE_SUITE, SAMPLE_INDEX = "containment/id", 0
 
 from apivot_client import PlannerClient, PlannerConnectionError, PlannerError  # noqa: E402
 from apivot_client.models import PlanRequest  # noqa: E402
 
 
 def sample_request() -> dict:
-    """A 320x240 drawing of a counter, a closed minifridge and two bowls, with the objects' centre points."""
-    from PIL import Image, ImageDraw
+    """The first observation of containment/id instance 0, as the closed-loop evaluator would send it."""
+    from sim_harness.env import KitchenEnv
+    from sim_harness.suites import make_instance
 
-    width, height = 320, 240
-    image = Image.new("RGB", (width, height), (222, 214, 198))  # wall
-    draw = ImageDraw.Draw(image)
-    draw.rectangle((0, 150, width, height), fill=(150, 112, 80))  # counter
-    draw.rectangle((200, 70, 290, 170), fill=(235, 235, 240), outline=(90, 90, 100), width=3)  # minifridge_1
-    draw.rectangle((205, 75, 285, 165), outline=(160, 160, 170), width=2)
-    draw.ellipse((60, 140, 110, 165), fill=(60, 110, 190))  # bowl_1
-    draw.ellipse((125, 142, 170, 166), fill=(200, 70, 60))  # bowl_2
-    buffer = io.BytesIO()
-    image.save(buffer, format="PNG")
-
-    def point(x: float, y: float) -> list[int]:
-        return [round(1000 * x / width), round(1000 * y / height)]
-
+    with KitchenEnv(make_instance(SAMPLE_SUITE, SAMPLE_INDEX, 0)) as env:
+        obs = env.observe()
     return {
-        "goal": "Place bowl_1 and bowl_2 inside minifridge_1.",
-        "image": base64.b64encode(buffer.getvalue()).decode(),
-        "objects": [
-            {"name": "bowl_1", "point": point(85, 152)},
-            {"name": "bowl_2", "point": point(147, 154)},
-            {"name": "minifridge_1", "point": point(245, 120)},
-            {"name": "counter_1", "point": point(160, 200)},
-        ],
-        "constraints": ["minifridge_1 door is closed", "bowl_1 is on counter_1", "bowl_2 is on counter_1"],
-        "max_new_tokens": 256,
+        "goal": obs.goal,
+        "image": base64.b64encode(obs.png()).decode(),
+        "objects": [o.model_dump() for o in obs.objects],
+        "constraints": obs.constraints,
+        "n_arms": obs.n_arms,
         "seed": 0,
     }
 
@@ -63,7 +48,7 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def run(checkpoint: str, timeout_s: float) -> int:
+def run(checkpoint: str, timeout_s: float, episodes: int, suite: str) -> int:
     request = PlanRequest.model_validate_json(SAMPLE.read_text())
     port = free_port()
     url = f"http://127.0.0.1:{port}"
@@ -93,7 +78,7 @@ def run(checkpoint: str, timeout_s: float) -> int:
             print(f"  invalid: {invalid.line!r}: {invalid.reason}")
         print(f"\nusage: {json.dumps(plan.usage.model_dump())}")
         print(f"timing (ms): {json.dumps({k: round(v, 1) for k, v in plan.timing.model_dump().items()})}")
-        return 0
+        return closed_loop(url, suite, episodes) if episodes else 0
     except PlannerError as exc:
         print(f"demo: {exc}", file=sys.stderr)
         return 1
@@ -104,6 +89,21 @@ def run(checkpoint: str, timeout_s: float) -> int:
         except subprocess.TimeoutExpired:
             server.kill()
             server.wait()
+
+
+def closed_loop(url: str, suite: str, episodes: int) -> int:
+    """The harness's own evaluator against the running server, then the report's results table."""
+    from sim_harness.report import load_runs, results_table
+
+    out = ROOT / "runs" / "demo" / time.strftime("%Y%m%d-%H%M%S")
+    command = [sys.executable, "-m", "sim_harness", "eval", "--endpoint", url, "--suite", suite,
+               "--episodes", str(episodes), "--workers", "2", "--out", str(out)]
+    print(f"\n$ {' '.join(command[1:])}", flush=True)
+    if subprocess.run(command, cwd=ROOT).returncode != 0:
+        print("demo: the closed-loop evaluation failed", file=sys.stderr)
+        return 1
+    print(f"\n{results_table(load_runs([str(out)]))}\nrun folder: {out.relative_to(ROOT)}")
+    return 0
 
 
 def _ready(client: PlannerClient) -> bool:
@@ -117,13 +117,15 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=str(ROOT / "checkpoints" / "apivot-tiny"))
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds for the server to be ready / to plan")
+    parser.add_argument("--episodes", type=int, default=10, help="closed-loop episodes after the sample (0: none)")
+    parser.add_argument("--suite", default=SAMPLE_SUITE, help="suite of the closed-loop episodes")
     parser.add_argument("--write-sample", type=Path, help="write a fresh sample request here and exit")
     args = parser.parse_args()
     if args.write_sample:
         args.write_sample.write_text(json.dumps(sample_request(), indent=1) + "\n")
         print(f"wrote {args.write_sample}")
         return 0
-    return run(args.checkpoint, args.timeout)
+    return run(args.checkpoint, args.timeout, args.episodes, args.suite)
 
 
 if __name__ == "__main__":

@@ -115,7 +115,8 @@ def results_table(runs: Sequence[Run]) -> str:
     interval, mean completion tokens per call and the visual-thought rate."""
     suites = sorted({run.suite for run in runs}, key=_suite_key)
     by_cell = {(run.label, run.suite): summarize(run.episodes) for run in runs}
-    header = ["Planner", "Avg success"]
+    with_avg = len(suites) > 1  # one suite: its column is the average
+    header = ["Planner"] + (["Avg success"] if with_avg else [])
     for suite in suites:
         title = suite_title(suite)
         header += [f"{title}: success (95 % CI)", f"{title}: tokens", f"{title}: VT rate"]
@@ -123,8 +124,8 @@ def results_table(runs: Sequence[Run]) -> str:
     for label in _labels(runs):
         cells = [by_cell.get((label, suite)) for suite in suites]
         # Like the seed's "Avg": the mean of per-suite success rates, shown only for rows that cover every suite.
-        avg = fmean(c["success_rate"] for c in cells) if all(cells) and len(suites) > 1 else None
-        row = [label, _fmt(avg, ".3f") if len(suites) > 1 else "—"]
+        avg = fmean(c["success_rate"] for c in cells) if all(cells) else None
+        row = [label] + ([_fmt(avg, ".3f")] if with_avg else [])
         for cell in cells:
             if cell is None:
                 row += ["—", "—", "—"]

@@ -77,11 +77,13 @@ def test_openapi_command_writes_the_generated_schema(tmp_path):
     assert out.read_text() == openapi_yaml()
 
 
-def test_demo_prints_the_trace_and_the_parsed_actions():
-    result = run([sys.executable, "scripts/demo.py", "--checkpoint", str(RANDOM_CHECKPOINT), "--timeout", "60"])
+def test_demo_prints_the_trace_the_parsed_actions_and_a_closed_loop_table():
+    result = run([sys.executable, "scripts/demo.py", "--checkpoint", str(RANDOM_CHECKPOINT), "--timeout", "60",
+                  "--episodes", "2"])
     assert result.returncode == 0, result.stderr
     assert "--- trace (random" in result.stdout and "--- parsed actions ---" in result.stdout
     assert "usage:" in result.stdout
+    assert "| Contain ID" in result.stdout and "(n=2)" in result.stdout
 
 
 def test_demo_fails_when_the_server_cannot_start(tmp_path):

@@ -1,0 +1,170 @@
+"""Retrain the shipped tiny checkpoints from scratch (``make tiny-checkpoints``).
+
+    python scripts/make_tiny_checkpoints.py [--config configs/tiny/pipeline.toml]
+
+Data flows one way, each step through the project's own CLI or API:
+  1. reference-trace datasets of containment/train and sorting/train   (python -m sim_harness datagen)
+     and their `always` and `text` variants                              (python -m sim_harness datagen variant)
+  2. a tokenizer trained on every prompt and trace of them, and a random tiny Qwen3-VL base (planner.tiny)
+  3. the base's text-only pretraining                                    (python -m training curriculum)
+  4. apivot-tiny (the three-stage curriculum) and text-tiny (text-only SFT), both from that base
+  5. the shipped folders: checkpoints/tiny-base (the base, servable as the no-adapter text-prompt baseline),
+     checkpoints/apivot-tiny and checkpoints/text-tiny (adapters + f_phi naming ../tiny-base/base)
+
+A step whose output is complete is skipped, and every tool it calls resumes its own partial output, so an
+interrupted run continues where it stopped. The wall time of each step goes to <work>/timings.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from planner.manifest import MANIFEST_NAME, Manifest  # noqa: E402
+
+
+def _run(*args: str) -> None:
+    print("+", " ".join(args), flush=True)
+    subprocess.run([sys.executable, *args], cwd=ROOT, check=True)
+
+
+class Timings:
+    def __init__(self, path: Path):
+        self.path = path
+        self.data = json.loads(path.read_text()) if path.is_file() else {}
+
+    def step(self, name: str, done: bool, action) -> None:
+        if done:
+            print(f"= {name}: complete, skipped", flush=True)
+            return
+        start = time.perf_counter()
+        action()
+        self.data[name] = round(time.perf_counter() - start, 1)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text(json.dumps(self.data, indent=2) + "\n")
+
+
+def _complete_dataset(folder: Path) -> bool:
+    return (folder / "stats.json").is_file()  # written last by datagen
+
+
+def _complete_checkpoint(folder: Path) -> bool:
+    return (folder / MANIFEST_NAME).is_file()  # written last by planner.tiny and by training
+
+
+def tokenizer_corpus(dataset_folders: list[Path]) -> list[str]:
+    """Every prompt (in its example's style) and every trace of the datasets."""
+    from apivot_client.models import SceneObject
+    from planner.prompts import build_prompt
+
+    texts = []
+    for folder in dataset_folders:
+        with (folder / "examples.jsonl").open() as fh:
+            for line in fh:
+                ex = json.loads(line)
+                objects = [SceneObject.model_validate(o) for o in ex["objects"]]
+                texts.append(build_prompt(ex["style"], goal=ex["goal"], objects=objects,
+                                          constraints=ex["constraints"], n_arms=ex["n_arms"]))
+                texts.append(ex["trace"])
+    return texts
+
+
+def build_random_base(out: Path, model_config: Path, vocab_size: int, seed: int, datasets: list[Path]) -> None:
+    from dataclasses import replace
+
+    from planner.tiny import TinySpec, build_tiny_checkpoint
+
+    spec = replace(TinySpec.load(model_config), tokenizer_vocab_size=vocab_size)
+    build_tiny_checkpoint(out, spec, seed=seed, corpus=tokenizer_corpus(datasets), overwrite=True)
+
+
+def _copy_into_place(build, dest: Path) -> None:
+    """Build the folder under a temporary name and rename it, so a half-written checkpoint never exists."""
+    tmp = dest.with_name(f".{dest.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    build(tmp)
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+
+
+def package(runs: dict[str, Path], dest: Path) -> None:
+    """The shipped layout: one base, and two adapters (plus f_phi) that name it."""
+    pretrain = Manifest.load(runs["pretrain"])
+
+    def base(tmp: Path) -> None:
+        shutil.copytree(runs["pretrain"] / pretrain.base_model, tmp / "base")
+        shutil.copy2(runs["pretrain"] / pretrain.projection_head, tmp / pretrain.projection_head)
+        pretrain.model_copy(update={
+            "name": "tiny-base",
+            "notes": "Tiny Qwen3-VL base, pretrained here on text-only traces of containment/train and sorting/train "
+                     "(make tiny-checkpoints); with no adapter and the text prompt it is the seed's base-VLM baseline.",
+        }).save(tmp)
+
+    _copy_into_place(base, dest / "tiny-base")
+    for key, name in (("apivot", "apivot-tiny"), ("text", "text-tiny")):
+        run = runs[key]
+        manifest = Manifest.load(run)
+
+        def adapter(tmp: Path, run=run, manifest=manifest, name=name) -> None:
+            shutil.copytree(run / manifest.adapter, tmp / manifest.adapter)
+            shutil.copy2(run / manifest.projection_head, tmp / manifest.projection_head)
+            manifest.model_copy(update={
+                "name": name,
+                "base_model": "../tiny-base/base",
+                "processor": None,
+                "notes": f"{manifest.notes}; base: checkpoints/tiny-base (make tiny-checkpoints)",
+            }).save(tmp)
+
+        _copy_into_place(adapter, dest / name)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", type=Path, default=ROOT / "configs" / "tiny" / "pipeline.toml")
+    args = parser.parse_args()
+    cfg = tomllib.loads(args.config.read_text())
+    work, data, dest = ROOT / cfg["work"], ROOT / cfg["data"], ROOT / cfg["checkpoints"]
+    timings = Timings(work / "timings.json")
+    seed, workers = str(cfg["seed"]), str(cfg["workers"])
+
+    variants = []
+    for ds in cfg["datasets"]:
+        src = data / ds["name"]
+        timings.step(f"datagen {ds['name']}", _complete_dataset(src), lambda src=src, ds=ds: _run(
+            "-m", "sim_harness", "datagen", "--suite", ds["suite"], "--n", str(ds["n"]), "--seed", seed,
+            "--workers", workers, "--out", str(src)))
+        variants.append(src)
+        for modality in ("always", "text"):
+            out = data / f"{ds['name']}-{modality}"
+            timings.step(f"variant {out.name}", _complete_dataset(out), lambda src=src, out=out, modality=modality: _run(
+                "-m", "sim_harness", "datagen", "variant", "--src", str(src), "--modality", modality, "--out", str(out)))
+            variants.append(out)
+
+    random_base = work / "random"
+    timings.step("tokenizer + random base", _complete_checkpoint(random_base), lambda: build_random_base(
+        random_base, ROOT / cfg["tokenizer"]["model"], cfg["tokenizer"]["vocab_size"], cfg["seed"], variants))
+
+    runs = {}
+    for key, config in cfg["training"].items():
+        out = ROOT / tomllib.loads((ROOT / config).read_text())["out"]
+        timings.step(f"train {key}", _complete_checkpoint(out), lambda config=config: _run(
+            "-m", "training", "curriculum", "--config", config))
+        runs[key] = out
+
+    timings.step("package", False, lambda: package(runs, dest))
+    print(json.dumps(timings.data), flush=True)
+
+
+if __name__ == "__main__":
+    main()
