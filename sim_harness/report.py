@@ -309,11 +309,17 @@ def constraint_table(tallies: dict[str, StepTally]) -> str:
 
 def write_report(
     specs: Sequence[str], out: Path, *, markdown_name: str = "report.md", title: str = "Closed-loop results",
-    occupancy_bins: int = 4,
+    occupancy_bins: int = 4, notes: Optional[Path] = None,
 ) -> Path:
-    """Write the markdown report and its plots into `out`; returns the markdown file's path."""
+    """Write the markdown report and its plots into `out`; returns the markdown file's path.
+
+    ``notes`` is a markdown file placed right after the results table (a discussion of the numbers), so a report
+    that is written again keeps it.
+    """
     if not specs:
         raise ReportError("give at least one run folder")
+    if notes is not None and not notes.is_file():
+        raise ReportError(f"--notes {notes}: no such file")
     runs = load_runs(specs)
     out.mkdir(parents=True, exist_ok=True)
     parts = [
@@ -327,6 +333,7 @@ def write_report(
         "",
         results_table(runs),
         "",
+        *([notes.read_text(encoding="utf-8").strip(), ""] if notes is not None else []),
         "## Runs",
         "",
         details_table(runs),

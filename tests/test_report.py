@@ -88,3 +88,14 @@ def test_runs_without_traces_or_occupancy_still_report(tmp_path):
     text = write_report([str(a)], tmp_path / "out").read_text()
     assert "no occupancy plot" in text and "visual_thoughts_by_constraint" not in text
     assert not (tmp_path / "out" / "visual_thoughts_by_constraint.png").exists()
+
+
+def test_notes_follow_the_results_table_and_a_missing_file_is_named(tmp_path):
+    a = make_run(tmp_path / "a", "expert", "containment/id", [True, False], kind="expert")
+    notes = tmp_path / "notes.md"
+    notes.write_text("The expert solves what it planned.\n")
+    text = write_report([str(a)], tmp_path / "out", notes=notes).read_text()
+    table_end = max(i for i, line in enumerate(text.splitlines()) if line.startswith("| expert"))
+    assert text.splitlines()[table_end + 2] == "The expert solves what it planned."
+    with pytest.raises(ReportError, match="no such file"):
+        write_report([str(a)], tmp_path / "out", notes=tmp_path / "missing.md")

@@ -150,12 +150,14 @@ def report_command(
     markdown: str = typer.Option("report.md", help="File name of the markdown report inside --out."),
     title: str = typer.Option("Closed-loop results", help="Heading of the report."),
     occupancy_bins: int = typer.Option(4, help="Occupancy-ratio bins of the Fig. 4 plot (quantiles)."),
+    notes: Optional[Path] = typer.Option(None, help="Markdown file placed after the results table (a discussion)."),
 ) -> None:
     """One table over any runs and suites (one row per planner label, one column group per suite) and plots."""
     from sim_harness.report import ReportError, write_report
 
     try:
-        path = write_report(runs, out, markdown_name=markdown, title=title, occupancy_bins=occupancy_bins)
+        path = write_report(runs, out, markdown_name=markdown, title=title, occupancy_bins=occupancy_bins,
+                            notes=notes)
     except ReportError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
