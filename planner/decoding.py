@@ -18,12 +18,29 @@ style masks the visual-thought and think tokens. ``max_reasoning_tokens`` bounds
 spent the runtime closes it (``</think><answer>\\n``, or ``\\nAnswer:\\n`` for the text style) and the model writes
 the answer. ``max_new_tokens`` bounds everything (finish_reason ``length``).
 
-Shapes: L = prompt length, n = tokens in one chunk, d = hidden size, V = vocabulary rows.
+Forwards: the prefill (image, M-RoPE grid positions, DeepStack) and every chunk of several tokens (a visual thought,
+the close of the reasoning section) run the model's own forward. A single text token runs ``Decoder.one_token_step``:
+the same decoder layers, final norm and lm_head with their weights, minus what one token does not need — the
+causal-mask construction (one query attends to every filled cache slot), the rotary computation (the request's
+cos/sin are computed once, by the model's rotary module) and the per-call output bookkeeping. On a CPU those are
+most of a step: eager PyTorch ops cost a few microseconds each, and the model's forward is ~580 of them.
+``Decoder(compile_step=True)`` also compiles that step with ``torch.compile`` at warm-up, and keeps the eager one when
+compiling fails or the compiled step disagrees with it.
+
+The KV cache is transformers' ``StaticCache``: preallocated slots written in place, not tensors concatenated at every
+step. Slots past the fed tokens are padding; the model's own forward masks them causally, and the one-token step
+attends through ``CachedSequence.filled``. Every forward attends over all allocated slots, so the cache starts with
+room for the prompt and an allotment of generated tokens and doubles the allotment when it fills. ``always``
+mode's rewind is a crop. A compiled step sees fixed shapes but the cache length, which is marked dynamic.
+
+Shapes: L = prompt length, n = tokens in one chunk, S = allocated cache slots (L + allotment), d = hidden size,
+h = head size, V = vocabulary rows.
 """
 
 from __future__ import annotations
 
 import bisect
+import logging
 import secrets
 import time
 from dataclasses import dataclass, field
@@ -33,14 +50,19 @@ from typing import Sequence
 import torch
 from PIL import Image
 from tokenizers.decoders import DecodeStream
-from transformers import DynamicCache
+from transformers import StaticCache
 
 from .grammar import ANSWER_CLOSE, ANSWER_OPEN, THINK_CLOSE, THINK_OPEN, PromptStyle, split_output
 from .grammar import _STEP_MARK as STEP_MARK  # the grammar's own step marker, so runtime and parser agree
 from .interface import check_deadline
 from .modeling import ModelLoadError, PlannerModel, single_token_id
 
+log = logging.getLogger(__name__)
+
 Mode = str  # "adaptive" | "always" | "never"
+# RoPE variants whose frequencies depend on the longest position of each call: a one-token step and a full forward
+# would rotate the same position differently, so the cache would not be the teacher-forced pass.
+_LENGTH_DEPENDENT_ROPE = ("dynamic", "longrope")
 
 
 @dataclass(frozen=True)
@@ -81,9 +103,14 @@ class DecodeOutput:
 
 
 class Decoder:
-    """Decodes planner traces with a loaded ``PlannerModel``. Stateless between requests; safe to share."""
+    """Decodes planner traces with a loaded ``PlannerModel``. Stateless between requests; safe to share.
 
-    def __init__(self, bundle: PlannerModel):
+    ``compile_step``: compile the one-token step at ``warmup`` (~15 s on a 2-core CPU, a few seconds once inductor's
+    on-disk cache holds the graph; on a CPU inductor needs a C++ compiler). Without it, or when compiling fails,
+    the step runs eagerly.
+    """
+
+    def __init__(self, bundle: PlannerModel, *, compile_step: bool = False):
         self.bundle = bundle
         self.model = bundle.model
         self.language_model = bundle.model.model.language_model
@@ -108,6 +135,12 @@ class Decoder:
             blocked |= think_ids | {self.vt.start}
         self.always_blocked = frozenset(blocked)
         self._mask_cache: dict[frozenset[int], torch.Tensor] = {}
+        rope_type = (config.text_config.rope_parameters or {}).get("rope_type", "default")
+        if any(kind in rope_type for kind in _LENGTH_DEPENDENT_ROPE):
+            raise ModelLoadError(f"rope_type {rope_type!r} rescales its frequencies with the sequence length; the "
+                                 "decode loop needs position embeddings that do not change as the sequence grows")
+        self.compile_step = compile_step
+        self.step = self.one_token_step  # the compiled twin replaces it at warm-up when asked for and when it works
 
     # ------------------------------------------------------------------------------------------------------------
     def encode_prompt(self, image: Image.Image, prompt: str):
@@ -129,10 +162,63 @@ class Decoder:
 
     @torch.inference_mode()
     def warmup(self, batch) -> None:
-        """Prefill, one visual-thought chunk and one token through the cache."""
+        """Prefill, one visual-thought chunk and one token through the cache; then compile the step if asked to."""
         seq = CachedSequence(self, batch, capacity=self.k + 3)
         seq.feed(self.vt.span(self.k))
         seq.feed([int(torch.argmax(seq.logits))])
+        if self.compile_step and not self.step_compiled:
+            self._compile_step(batch)
+
+    def one_token_step(self, token, cos, sin, filled, cache):
+        """One text token through the decoder stack: the model's own layers, final norm and lm_head.
+
+        token [1, 1]; cos, sin [1, 1, h] (its rotary embedding); filled [1, 1, 1, S] (the cache slots it attends to,
+        its own included); cache: the request's StaticCache, which each layer writes its key and value into.
+        Returns the last-layer (post-norm) hidden state [1, 1, d] and the next-token logits [1, V].
+        """
+        text_model = self.language_model
+        hidden = text_model.embed_tokens(token)  # [1, 1, d]
+        for layer in text_model.layers:
+            hidden = layer(hidden, position_embeddings=(cos, sin), attention_mask=filled, cache=cache)
+        hidden = text_model.norm(hidden)
+        return hidden, self.lm_head(hidden[:, -1])
+
+    def _compile_step(self, batch) -> None:
+        """Swap in ``torch.compile(one_token_step)`` if it compiles here and gives the eager step's logits and state.
+
+        One graph serves every request: the cache length is marked dynamic (requests differ in prompt and budget,
+        caches grow), every other shape is fixed. On a CPU the C++ wrapper and skipping the guards on the modules
+        (frozen for inference) take ~0.2 ms of Python off each step. The graph reads the weights at every call, so
+        a second planner of the same architecture runs it with its own weights; one of another architecture gets
+        the graph too (the module guards are skipped), fails the check below and decodes eagerly.
+        """
+        on_cpu = self.bundle.device.type == "cpu"
+        options = {"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe, "cpp_wrapper": on_cpu}
+        compiled = torch.compile(self.one_token_step, fullgraph=True, dynamic=False, options=options)
+        reference, trial = CachedSequence(self, batch, capacity=1), CachedSequence(self, batch, capacity=1)
+        token = [int(torch.argmax(reference.logits))]
+        expected = reference.feed(token)  # eager, [1, d]
+        started = time.perf_counter()
+        try:
+            self.step = compiled
+            matches = torch.allclose(trial.feed(token), expected, atol=1e-4) and torch.allclose(
+                trial.logits, reference.logits, atol=1e-4
+            )
+        except Exception as exc:  # no C++ compiler, an unsupported backend, an inductor bug: decode eagerly
+            self.step = self.one_token_step
+            first_line = (str(exc).strip().splitlines() or [""])[0]  # inductor appends pages of hints
+            log.warning("torch.compile of the decode step failed, decoding eagerly: %s: %s", type(exc).__name__,
+                        first_line)
+            return
+        if not matches:
+            self.step = self.one_token_step
+            log.warning("the compiled decode step disagrees with the eager one beyond 1e-4; decoding eagerly")
+            return
+        log.info("decode step compiled and checked in %.1f s", time.perf_counter() - started)
+
+    @property
+    def step_compiled(self) -> bool:
+        return self.step != self.one_token_step
 
     @torch.inference_mode()
     def decode(self, batch, settings: DecodeSettings, *, deadline: Optional[float] = None) -> DecodeOutput:
@@ -140,24 +226,24 @@ class Decoder:
 
 
 class CachedSequence:
-    """One request's KV cache: the prompt prefilled with the image, then chunks fed through the cache.
+    """One request's KV cache: the prompt prefilled with the image, then tokens and chunks fed through the cache.
 
+    ``capacity``: how many tokens may be fed after the prompt. The cache is allocated for the prompt plus an
+    ``allotment`` of them and doubles the allotment when it fills, since every forward attends over all allocated
+    slots (the padding ones masked): a 300-token plan under a 1024-token budget does not pay for 1024.
     ``logits`` [V] (float32) always holds the next-token logits after the last fed position.
     """
 
-    def __init__(self, decoder: Decoder, batch, capacity: int):
+    def __init__(self, decoder: Decoder, batch, capacity: int, *, allotment: int = 256):
         model = decoder.model
         self.decoder = decoder
         input_ids = batch["input_ids"]  # [1, L]
         position_ids, rope_delta = model.model.get_rope_index(
             input_ids, batch["mm_token_type_ids"], batch["image_grid_thw"]
         )  # [3, 1, L], [1, 1]
-        self.length = input_ids.shape[1]
-        # Positions of every token this request may generate, sliced per chunk: [3, 1, L + capacity].
-        self.positions = (torch.arange(self.length + capacity, device=input_ids.device) + rope_delta[0]).view(
-            1, 1, -1
-        ).expand(3, 1, -1)
-        self.cache = DynamicCache(config=model.config.text_config)
+        self.prompt_length = self.length = input_ids.shape[1]
+        self.max_length = self.length + capacity
+        self.cache, self.filled = self._allocate(self.length + min(capacity, allotment))
         out = model.model(
             input_ids=input_ids,
             attention_mask=batch.get("attention_mask"),
@@ -168,28 +254,72 @@ class CachedSequence:
             cache=self.cache,
             use_cache=True,
         )
-        self.logits: Optional[torch.Tensor] = decoder.lm_head(out.last_hidden_state[0, -1]).float()  # [V]
+        hidden = out.last_hidden_state  # [1, L, d]
+        # Every generated token is text: position t + rope_delta on all three M-RoPE axes. [3, 1, capacity]
+        self.positions = (torch.arange(self.length, self.max_length, device=input_ids.device) + rope_delta[0]).view(
+            1, 1, -1
+        ).expand(3, 1, -1)
+        # Their rotary embeddings, by the model's own rotary module, once per request: cos, sin [capacity, 1, h],
+        # so that one token's [1, 1, h] slice has the same strides whatever the capacity (a compiled step checks).
+        cos, sin = decoder.language_model.rotary_emb(hidden, self.positions)  # [1, capacity, h]
+        self.cos, self.sin = cos.view(-1, 1, cos.shape[-1]), sin.view(-1, 1, sin.shape[-1])
+        self.logits: Optional[torch.Tensor] = decoder.lm_head(hidden[0, -1]).float()  # [V]
+        self._mark_length_dynamic()
+
+    def _allocate(self, slots: int) -> tuple[StaticCache, torch.Tensor]:
+        """An empty cache of S = ``slots`` and the mask of its slots holding fed tokens [1, 1, 1, S], with the
+        ones fed so far marked (a one-token query attends to exactly those)."""
+        cache = StaticCache(config=self.decoder.model.config.text_config, max_cache_len=slots)
+        filled = torch.zeros(1, 1, 1, slots, dtype=torch.bool, device=self.decoder.bundle.device)
+        filled[..., : self.length] = True
+        return cache, filled
+
+    def _make_room(self, n: int) -> None:
+        """Grow the cache (double its generated slots, at most to ``max_length``) when n more tokens do not fit."""
+        if self.length + n > self.max_length:
+            raise ValueError(f"this sequence holds {self.max_length} tokens; {self.length} are in, {n} more do not fit")
+        if self.length + n <= self.filled.shape[-1]:
+            return
+        allotment = max(2 * (self.filled.shape[-1] - self.prompt_length), self.length + n - self.prompt_length)
+        cache, filled = self._allocate(min(self.prompt_length + allotment, self.max_length))
+        for layer_idx, layer in enumerate(self.cache.layers):
+            cache.update(layer.keys[:, :, : self.length], layer.values[:, :, : self.length], layer_idx)
+        self.cache, self.filled = cache, filled
+        self._mark_length_dynamic()
+
+    def _mark_length_dynamic(self) -> None:
+        """Tell torch.compile that the cache length varies (dim 2 of keys and values, dim 3 of ``filled``): one
+        compiled step then serves every request and every growth, and never recompiles for a new length."""
+        for layer in self.cache.layers:
+            torch._dynamo.mark_dynamic(layer.keys, 2)
+            torch._dynamo.mark_dynamic(layer.values, 2)
+        torch._dynamo.mark_dynamic(self.filled, 3)
 
     def feed(self, ids: list[int]) -> torch.Tensor:
         """One forward over ``ids`` (n tokens); returns their last-layer hidden states [n, d]."""
         n = len(ids)
-        chunk = torch.tensor([ids], dtype=torch.long, device=self.positions.device)  # [1, n]
-        out = self.decoder.language_model(
-            input_ids=chunk,
-            position_ids=self.positions[:, :, self.length : self.length + n],
-            cache=self.cache,
-            use_cache=True,
-        )
-        hidden = out.last_hidden_state[0]  # [n, d]
-        self.logits = self.decoder.lm_head(hidden[-1]).float()
+        self._make_room(n)
+        at = self.length - self.prompt_length  # index of the first of them among the generated positions
+        chunk = torch.tensor([ids], dtype=torch.long, device=self.filled.device)  # [1, n]
+        self.filled[..., self.length : self.length + n] = True
+        if n == 1:
+            cos, sin = self.cos[at : at + 1], self.sin[at : at + 1]  # [1, 1, h]
+            hidden, logits = self.decoder.step(chunk, cos, sin, self.filled, self.cache)  # [1, 1, d], [1, V]
+        else:
+            hidden = self.decoder.language_model(
+                input_ids=chunk, position_ids=self.positions[:, :, at : at + n], cache=self.cache, use_cache=True
+            ).last_hidden_state  # [1, n, d]
+            logits = self.decoder.lm_head(hidden[:, -1])  # [1, V]
+        self.logits = logits[0].float()
         self.length += n
-        return hidden
+        return hidden[0]
 
     def rewind(self, n: int) -> None:
         """Forget the last n fed tokens (their keys and values); the next ``feed`` continues from there."""
         if n:
             self.cache.crop(-n)
             self.length -= n
+            self.filled[..., self.length : self.length + n] = False
             self.logits = None
 
 

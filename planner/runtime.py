@@ -27,12 +27,14 @@ from .prompts import build_prompt
 class ModelPlanner(Planner):
     kind = "model"
 
-    def __init__(self, name: str, checkpoint_dir: Path, manifest: Manifest, bundle: PlannerModel):
+    def __init__(
+        self, name: str, checkpoint_dir: Path, manifest: Manifest, bundle: PlannerModel, *, compile_decode: bool = False
+    ):
         self.name = name
         self.checkpoint_dir = checkpoint_dir
         self.manifest = manifest
         self.bundle = bundle
-        self.decoder = Decoder(bundle)
+        self.decoder = Decoder(bundle, compile_step=compile_decode)
         self._info = PlannerInfo(
             name=name,
             kind=self.kind,
@@ -54,20 +56,23 @@ class ModelPlanner(Planner):
         device: Optional[str | torch.device] = None,
         dtype: Optional[torch.dtype] = None,
         allow_download: bool = False,
+        compile_decode: bool = False,
     ) -> "ModelPlanner":
-        """Load a model checkpoint; nothing is downloaded unless ``allow_download``."""
+        """Load a model checkpoint; nothing is downloaded unless ``allow_download``. ``compile_decode``: compile the
+        one-token decode step at ``warmup`` (see ``planner.decoding``)."""
         checkpoint_dir = Path(checkpoint_dir)
         manifest = manifest or Manifest.load(checkpoint_dir)
         bundle = load_planner_model(
             checkpoint_dir, manifest, device=device, dtype=dtype, allow_download=allow_download
         )
-        return cls(name or manifest.name, checkpoint_dir, manifest, bundle)
+        return cls(name or manifest.name, checkpoint_dir, manifest, bundle, compile_decode=compile_decode)
 
     def info(self) -> PlannerInfo:
         return self._info
 
     def warmup(self) -> None:
-        """Prefill, one visual-thought chunk, one token and a short plan, so the first request pays no first-call cost."""
+        """Prefill, one visual-thought chunk, one token (and the step's compilation, when asked for) and a short plan,
+        so the first request pays no first-call cost."""
         request = PlanRequest(
             goal="Place bowl_1 inside minifridge_1.",
             image="-",

@@ -7,6 +7,7 @@ trace under adaptive decoding, which also proves the loop feeds visual thoughts 
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 
@@ -99,16 +100,16 @@ def overfit(overfit_checkpoint):
     return load_planner(overfit_checkpoint)
 
 
-def test_chunked_decode_matches_one_full_forward(tiny_checkpoint):
-    """prefill (with the image) + one-token and visual-thought chunks through the cache == one teacher-forced pass."""
-    bundle = load_planner_model(tiny_checkpoint)
-    decoder, tokenizer, vt = Decoder(bundle), bundle.tokenizer, bundle.visual_thought_ids
+def assert_chunked_decode_matches_one_full_forward(decoder: Decoder, *, allotment: int = 256):
+    """prefill (with the image) + one-token steps and visual-thought chunks through the cache == one teacher-forced
+    pass of the model, logits and last-layer hidden states to 1e-4."""
+    bundle, tokenizer, vt = decoder.bundle, decoder.tokenizer, decoder.vt
     batch = decoder.encode_prompt(scene_image(3), build_prompt("apivot", goal=GOAL, objects=OBJECTS))
     text_ids = tokenizer("<think>Step 1: open it. ", add_special_tokens=False)["input_ids"]
     tail_ids = tokenizer(" Step 2: done.</think>", add_special_tokens=False)["input_ids"]
     chunks = [[t] for t in text_ids] + [vt.span(K)] + [[t] for t in tail_ids]
     with torch.inference_mode():
-        seq = CachedSequence(decoder, batch, capacity=64)
+        seq = CachedSequence(decoder, batch, capacity=64, allotment=allotment)
         hidden, logits = [], [seq.logits]
         for chunk in chunks:
             h = seq.feed(chunk)  # [n, d]
@@ -132,6 +133,81 @@ def test_chunked_decode_matches_one_full_forward(tiny_checkpoint):
     # H of the visual thought: the K pad positions of the chunk
     start = len(text_ids)
     assert torch.allclose(hidden[start][1 : K + 1], full_hidden[start + 1 : start + 1 + K], atol=1e-4)
+    return seq
+
+
+# allotment 256: one allocation (the capacity, 64); 5: the cache starts with 5 generated slots and doubles as it fills
+@pytest.mark.parametrize("allotment", [256, 5])
+def test_chunked_decode_matches_one_full_forward(tiny_checkpoint, allotment):
+    decoder = Decoder(load_planner_model(tiny_checkpoint))
+    assert not decoder.step_compiled  # one-token feeds take the lean eager step
+    seq = assert_chunked_decode_matches_one_full_forward(decoder, allotment=allotment)
+    slots = seq.filled.shape[-1] - seq.prompt_length
+    assert slots == 64 if allotment == 256 else 5 < slots < 64
+
+
+def test_rewind_forgets_tokens_across_cache_growth(tiny_checkpoint):
+    """Feeding, rewinding (as ``always`` mode does) and feeding again == feeding only what was kept."""
+    decoder = Decoder(load_planner_model(tiny_checkpoint))
+    batch = decoder.encode_prompt(scene_image(4), build_prompt("apivot", goal=GOAL, objects=OBJECTS))
+    words = decoder.tokenizer(" open the fridge then pick the bowl", add_special_tokens=False)["input_ids"]
+    kept, dropped, after = words[:3], words[3:], [decoder.vt.span(K), [words[0]]]
+    with torch.inference_mode():
+        seq = CachedSequence(decoder, batch, capacity=48, allotment=4)
+        for token in kept + dropped:
+            seq.feed([token])
+        seq.feed(decoder.vt.span(K))  # grows the cache past its first allotments
+        seq.rewind(len(dropped) + K + 2)
+        assert seq.length == seq.prompt_length + len(kept) and seq.logits is None
+        got = [seq.feed(chunk) for chunk in after]
+        fresh = CachedSequence(decoder, batch, capacity=48)
+        for token in kept:
+            fresh.feed([token])
+        expected = [fresh.feed(chunk) for chunk in after]
+    for g, e in zip(got, expected):
+        assert torch.allclose(g, e, atol=1e-5)
+    assert torch.allclose(seq.logits, fresh.logits, atol=1e-5)
+
+
+def has_cpp_compiler() -> bool:
+    return shutil.which(os.environ.get("CXX", "g++")) is not None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not has_cpp_compiler(), reason="torch.compile on a CPU needs a C++ compiler")
+def test_compiled_step_matches_the_full_forward_and_never_recompiles(tiny_checkpoint, overfit):
+    """The compiled one-token step (as ``--compile-decode`` warms it up) is the same model: the chunk-equivalence
+    check holds with it, a plan decodes to the eager decoder's trace, and new cache lengths reuse its one graph."""
+    decoder = Decoder(load_planner_model(tiny_checkpoint), compile_step=True)
+    batch = decoder.encode_prompt(scene_image(3), build_prompt("apivot", goal=GOAL, objects=OBJECTS))
+    decoder.warmup(batch)
+    assert decoder.step_compiled
+    with torch.compiler.set_stance("fail_on_recompile"):  # a recompile would raise
+        assert_chunked_decode_matches_one_full_forward(decoder, allotment=5)
+        # A second model of the same architecture shares the graph and computes with its own weights.
+        compiled = load_planner(overfit.checkpoint_dir, compile_decode=True)
+        compiled.warmup()
+        assert compiled.decoder.step_compiled
+        for kw in ({}, {"mode": "always", "max_new_tokens": 300}):  # a longer budget, a cache that grows, rewinds
+            assert compiled.plan(request(**kw), scene_image()).trace == overfit.plan(request(**kw), scene_image()).trace
+
+
+def test_step_stays_eager_when_it_cannot_compile(tiny_checkpoint, monkeypatch, caplog):
+    """No working C++ compiler (the inductor CPU backend's need): the warm-up logs it and decoding stays eager."""
+    import torch._functorch.config
+    import torch._inductor.config
+
+    monkeypatch.setattr(torch._inductor.config.cpp, "cxx", (None, "/nonexistent/c++"))
+    monkeypatch.setattr(torch._inductor.config, "fx_graph_cache", False)  # no compiled graph from an earlier run
+    monkeypatch.setattr(torch._functorch.config, "enable_autograd_cache", False)
+    torch._dynamo.reset()
+    planner = load_planner(tiny_checkpoint, compile_decode=True)
+    with caplog.at_level("WARNING", logger="planner.decoding"):
+        planner.warmup()
+    torch._dynamo.reset()  # nothing half-compiled is left for later tests
+    assert not planner.decoder.step_compiled
+    assert "torch.compile of the decode step failed" in caplog.text and "C++ compiler" in caplog.text
+    assert planner.plan(request(max_new_tokens=8), scene_image()).usage.completion_tokens == 8
 
 
 def test_adaptive_greedy_reproduces_the_trained_trace(overfit):
