@@ -37,6 +37,14 @@ def serve(
     queue_size: int = typer.Option(DEFAULTS.queue_size, help="Calls admitted per planner, running or waiting (503 beyond)."),
     request_timeout_s: float = typer.Option(DEFAULTS.request_timeout_s, help="Seconds from arrival to a 504."),
     log_level: str = typer.Option(DEFAULTS.log_level, help="uvicorn / server log level."),
+    torch_threads: Optional[int] = typer.Option(
+        DEFAULTS.torch_threads, help="torch intra-op threads, set before planners load (default: torch's, one per core)."
+    ),
+    compile_decode: bool = typer.Option(
+        DEFAULTS.compile_decode,
+        help="Compile model planners' one-token decode step with torch.compile at warm-up (slower start, faster "
+        "decoding; on a CPU it needs a C++ compiler, and without one the step stays eager).",
+    ),
 ) -> None:
     if ctx.invoked_subcommand is not None:
         return
@@ -53,6 +61,8 @@ def serve(
         queue_size=queue_size,
         request_timeout_s=request_timeout_s,
         log_level=log_level,
+        torch_threads=torch_threads,
+        compile_decode=compile_decode,
     )
     try:
         app = create_app(config)

@@ -42,6 +42,8 @@ class ServerConfig:
     queue_size: int = 16  # per planner: requests admitted (running + waiting); beyond it, 503 with Retry-After
     request_timeout_s: float = 120.0  # from arrival; past it, 504 (the planner gets it as its deadline)
     log_level: str = "info"
+    torch_threads: Optional[int] = None  # torch intra-op threads, set before planners load (None: torch's default)
+    compile_decode: bool = False  # model planners compile their one-token decode step at warm-up (torch.compile)
 
     def validate(self) -> None:
         limits = {
@@ -53,6 +55,8 @@ class ServerConfig:
         for name, value in limits.items():
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
+        if self.torch_threads is not None and self.torch_threads < 1:
+            raise ValueError(f"torch_threads must be >= 1, got {self.torch_threads}")
         if not self.request_timeout_s > 0:
             raise ValueError(f"request_timeout_s must be > 0, got {self.request_timeout_s}")
         if not 0 <= self.port <= 65535:

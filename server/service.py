@@ -20,6 +20,7 @@ import anyio
 
 from apivot_client.models import CheckpointIdentity, PlannerInfo, PlanRequest, PlanResponse, Timing
 from planner.interface import DeadlineExceeded, Planner, PlanRequestError, PlanResult, check_deadline
+from planner.manifest import Manifest
 from planner.registry import load_planner
 
 from .config import CheckpointSpec, ServerConfig
@@ -97,6 +98,10 @@ class PlannerService:
         self._loader.start()
 
     def _load_all(self) -> None:
+        if self.config.torch_threads is not None:
+            import torch  # only when asked: a server of non-model planners never imports it
+
+            torch.set_num_threads(self.config.torch_threads)  # process-wide; planner threads start after this
         for spec in self.config.checkpoints:
             try:
                 self._load(spec)
@@ -110,7 +115,9 @@ class PlannerService:
 
     def _load(self, spec: CheckpointSpec) -> None:
         started = time.perf_counter()
-        planner = load_planner(spec.path, name=spec.name)
+        is_model = Manifest.load(spec.path).kind == "model"
+        options = {"compile_decode": self.config.compile_decode} if is_model else {}  # a model planner's own option
+        planner = load_planner(spec.path, name=spec.name, **options)
         planner.warmup()
         self.workers[planner.name] = PlannerWorker(planner, self.config.queue_size, self.metrics)
         log.info("loaded planner %s (%s) in %.1fs", planner.name, planner.kind, time.perf_counter() - started)

@@ -12,7 +12,7 @@ from apivot_client import AuthenticationError, PlannerClient
 from planner.manifest import Manifest
 from server.__main__ import openapi_yaml
 
-from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, ROOT
+from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, ROOT, png_bytes
 
 SERVER = [sys.executable, "-m", "server"]
 
@@ -47,6 +47,31 @@ def test_serves_with_the_api_key_from_the_environment_and_stops_cleanly():
         _, stderr = process.communicate(timeout=30)
     # uvicorn shuts down gracefully, then re-raises the SIGTERM it caught (status -15), as a signalled process should
     assert process.returncode in (0, -15) and "Traceback" not in stderr, stderr
+
+
+@pytest.mark.slow
+def test_torch_threads_and_a_compiled_decode_step_beside_a_planner_without_a_model(tiny_checkpoint):
+    port = free_port()
+    process = subprocess.Popen(
+        SERVER + ["--checkpoint", str(tiny_checkpoint), "--checkpoint", f"floor={RANDOM_CHECKPOINT}",
+                  "--port", str(port), "--torch-threads", "1", "--compile-decode"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        with PlannerClient(f"http://127.0.0.1:{port}") as client:
+            client.wait_ready(timeout=300)  # warm-up compiles the step
+            plan = client.plan(png_bytes(), GOAL, OBJECTS, max_new_tokens=12)
+            assert plan.usage.completion_tokens > 0
+            assert client.plan(png_bytes(), GOAL, OBJECTS, planner="floor").planner == "floor"
+    finally:
+        process.terminate()
+        _, stderr = process.communicate(timeout=30)
+    assert "decode step compiled and checked" in stderr, stderr
+
+
+def test_torch_threads_must_be_positive():
+    result = run(SERVER + ["--checkpoint", str(RANDOM_CHECKPOINT), "--torch-threads", "0"])
+    assert result.returncode == 2 and "torch_threads must be >= 1" in result.stderr
 
 
 def test_a_folder_without_a_manifest_exits_2_naming_it(tmp_path):
