@@ -4,20 +4,25 @@
    number of new tokens. The untrained model never stops by itself in a useful place, so both decode exactly N
    tokens with end-of-sequence masked (``generate(min_new_tokens=N)`` masks it the same way) and with the same ids
    suppressed (the runtime never samples visual-thought pads/ends or image tokens; ``suppress_tokens`` does that
-   for ``generate``). The two token sequences are checked to be identical. Per-token cost = decode time / decode
+   for ``generate``). The token sequences are checked to be identical. Per-token cost = decode time / decode
    forwards: the runtime feeds each of its N tokens; ``generate`` runs N - 1 forwards after its prefill, timed as
-   t(N) - t(1). Both run on a worker thread, as in the server.
+   t(N) - t(1). The runtime runs twice, interleaved with ``generate``: with the eager one-token step (the server's
+   default) and with the step compiled at warm-up (``--compile-decode``; its compile time is reported, not
+   counted). All run on a worker thread, as in the server.
 2. One visual thought (``<|vt_start|>`` + K pads + ``<|vt_end|>`` as one chunk) vs one decode step, both one
-   forward through the same warm KV cache, alternated so the context length is the same; best of 60 each.
+   forward through the same warm KV cache, alternated so the context length is the same; best of 60 each; for
+   each step kind.
 3. The share of a ``POST /plan`` call spent outside the model (HTTP, JSON, base64 + PNG decode, prompt building,
    chat template, tokenisation, image preprocessing, parsing): a real server on a free loopback port, a 448 x 448
    PNG observation (the harness's frame size), a plan of ~300 new tokens.
    outside = client wall time - (prefill_ms + decode_ms).
 
-Last line: one JSON object with ``runtime_vs_generate``, ``visual_thought_vs_step``, ``outside_model_share`` and
-the figures they come from. Targets (2 CPU cores): >= 4, <= 2, <= 0.05.
+The headline ``runtime_vs_generate``, ``visual_thought_vs_step`` and the /plan call use the fastest step the server
+can run (``decode_step``: "compiled" when it compiled here, else "eager"); the ``*_eager`` figures sit beside them.
+Last line: one JSON object with those and the figures they come from. Targets (2 CPU cores): >= 4, <= 2, <= 0.05.
 
     python bench/plan_latency.py [--checkpoint checkpoints/tiny-random] [--tokens 200] [--repeats 3] [--threads 1]
+                                 [--no-compile]
 
 On a machine other jobs are using, pass ``--threads 1``: two-thread torch ops wait for the busy core at every
 parallel region and the figures turn to noise; the tiny model is no faster on two threads anyway.
@@ -78,9 +83,11 @@ def ms(seconds: float) -> float:
     return round(seconds * 1e3, 3)
 
 
-def decode_speed(decoder: Decoder, batch, tokens: int, repeats: int) -> dict:
-    bundle = decoder.bundle
-    suppress = sorted(set(decoder.always_blocked) | {bundle.visual_thought_ids.start})
+def decode_speed(decoders: dict[str, Decoder], batch, tokens: int, repeats: int) -> dict:
+    """ms per token of each runtime decoder (eager step, compiled step) and of generate(), interleaved."""
+    eager = decoders["eager"]  # every decoder wraps the same model
+    bundle = eager.bundle
+    suppress = sorted(set(eager.always_blocked) | {bundle.visual_thought_ids.start})
     prompt_len = batch["input_ids"].shape[1]
 
     def run_generate(n: int):
@@ -91,28 +98,33 @@ def decode_speed(decoder: Decoder, batch, tokens: int, repeats: int) -> dict:
         return time.perf_counter() - started, out[0, prompt_len:].tolist()
 
     settings = DecodeSettings(mode="never", max_new_tokens=tokens, ignore_stops=True)
-    runtime_per_token, generate_per_token = [], []
-    runtime_tokens = generate_tokens = None
+    runtime_per_token = {name: [] for name in decoders}
+    runtime_tokens, generate_per_token, generate_tokens = {}, [], None
     with torch.inference_mode():
-        decoder.decode(batch, DecodeSettings(mode="never", max_new_tokens=8, ignore_stops=True))  # warm both
+        for decoder in decoders.values():  # warm every path
+            decoder.decode(batch, DecodeSettings(mode="never", max_new_tokens=8, ignore_stops=True))
         run_generate(8)
-        for _ in range(repeats):  # interleaved, so load changes hit both alike
-            out = decoder.decode(batch, settings)
-            runtime_per_token.append(out.decode_ms / 1e3 / len(out.token_ids))
-            runtime_tokens = out.token_ids
+        for _ in range(repeats):  # interleaved, so load changes hit all alike
+            for name, decoder in decoders.items():
+                out = decoder.decode(batch, settings)
+                runtime_per_token[name].append(out.decode_ms / 1e3 / len(out.token_ids))
+                runtime_tokens[name] = out.token_ids
             t_one, _ = run_generate(1)
             t_all, generate_tokens = run_generate(tokens)
             generate_per_token.append((t_all - t_one) / (tokens - 1))
-    runtime_s, generate_s = statistics.median(runtime_per_token), statistics.median(generate_per_token)
-    return {
+    generate_s = statistics.median(generate_per_token)
+    figures = {
         "new_tokens": tokens,
-        "same_tokens": runtime_tokens == generate_tokens,
-        "runtime_ms_per_token": ms(runtime_s),
+        "same_tokens": all(t == generate_tokens for t in runtime_tokens.values()),
         "generate_ms_per_token": ms(generate_s),
-        "runtime_tokens_per_s": round(1 / runtime_s, 1),
         "generate_tokens_per_s": round(1 / generate_s, 1),
-        "runtime_vs_generate": round(generate_s / runtime_s, 3),
     }
+    for name in decoders:
+        runtime_s = statistics.median(runtime_per_token[name])
+        figures[f"runtime_{name}_ms_per_token"] = ms(runtime_s)
+        figures[f"runtime_{name}_tokens_per_s"] = round(1 / runtime_s, 1)
+        figures[f"runtime_{name}_vs_generate"] = round(generate_s / runtime_s, 3)
+    return figures
 
 
 def visual_thought_cost(decoder: Decoder, batch, repeats: int = 60) -> dict:
@@ -144,7 +156,7 @@ def visual_thought_cost(decoder: Decoder, batch, repeats: int = 60) -> dict:
     }
 
 
-def outside_model_share(checkpoint: Path, tokens: int, repeats: int) -> dict:
+def outside_model_share(checkpoint: Path, tokens: int, repeats: int, compile_decode: bool) -> dict:
     import httpx
 
     from server.background import BackgroundServer
@@ -159,10 +171,12 @@ def outside_model_share(checkpoint: Path, tokens: int, repeats: int) -> dict:
         "constraints": CONSTRAINTS,
         "max_new_tokens": tokens,
     }
-    config = ServerConfig(checkpoints=[CheckpointSpec.parse(str(checkpoint))], request_timeout_s=600)
+    config = ServerConfig(
+        checkpoints=[CheckpointSpec.parse(str(checkpoint))], request_timeout_s=600, compile_decode=compile_decode
+    )
     shares, walls, model_ms, preprocess, http, completion = [], [], [], [], [], []
     with BackgroundServer(config) as server, httpx.Client(base_url=server.url, timeout=600) as client:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300  # loading includes compiling the step
         while client.get("/ready").status_code != 200:
             if time.monotonic() > deadline:
                 raise RuntimeError("server not ready")
@@ -204,34 +218,54 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None,
                         help="torch intra-op threads (default: torch's, one per core). 1 is as fast for the tiny "
                              "model and far less hurt by other processes on a busy machine")
+    parser.add_argument("--no-compile", action="store_true",
+                        help="measure the eager decode step only (the server's default, without --compile-decode)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
 
     bundle = load_planner_model(args.checkpoint)
-    decoder = Decoder(bundle)
+    decoders = {"eager": Decoder(bundle)}
     prompt = build_prompt(bundle.prompt_style, goal=GOAL, objects=[SceneObject(**o) for o in OBJECTS],
                           constraints=CONSTRAINTS)
-    batch = decoder.encode_prompt(observation(), prompt)
+    batch = decoders["eager"].encode_prompt(observation(), prompt)
     figures = {
         "checkpoint": str(args.checkpoint),
         "device": str(bundle.device),
         "torch_threads": torch.get_num_threads(),
         "prompt_tokens": int(batch["input_ids"].shape[1]),
     }
-    figures.update(on_worker_thread(decode_speed, decoder, batch, args.tokens, args.repeats))
-    print(f"decode: runtime {figures['runtime_ms_per_token']} ms/token, generate() "
-          f"{figures['generate_ms_per_token']} ms/token -> {figures['runtime_vs_generate']}x "
-          f"(identical tokens: {figures['same_tokens']})")
-    figures.update(on_worker_thread(visual_thought_cost, decoder, batch))
-    print(f"visual thought: {figures['visual_thought_ms']} ms for {figures['visual_thought_tokens']} tokens in one "
-          f"forward vs {figures['decode_step_ms']} ms per decode step -> {figures['visual_thought_vs_step']} steps")
+    if not args.no_compile:  # as the server's warm-up does with --compile-decode
+        compiled = Decoder(bundle, compile_step=True)
+        started = time.perf_counter()
+        on_worker_thread(compiled.warmup, batch)
+        figures["compile_warmup_s"] = round(time.perf_counter() - started, 1)
+        if compiled.step_compiled:
+            decoders["compiled"] = compiled
+    # The headline figures are the fastest step the server can run: compiled when it compiled.
+    headline = "compiled" if "compiled" in decoders else "eager"
+    figures["decode_step"] = headline
+
+    figures.update(on_worker_thread(decode_speed, decoders, batch, args.tokens, args.repeats))
+    figures["runtime_ms_per_token"] = figures[f"runtime_{headline}_ms_per_token"]
+    figures["runtime_vs_generate"] = figures[f"runtime_{headline}_vs_generate"]
+    for name in decoders:
+        print(f"decode ({name} step): runtime {figures[f'runtime_{name}_ms_per_token']} ms/token, generate() "
+              f"{figures['generate_ms_per_token']} ms/token -> {figures[f'runtime_{name}_vs_generate']}x "
+              f"(identical tokens: {figures['same_tokens']})")
+    for name, decoder in decoders.items():
+        cost = on_worker_thread(visual_thought_cost, decoder, batch)
+        figures.update({f"{key}_{name}" if key != "visual_thought_tokens" else key: v for key, v in cost.items()})
+        print(f"visual thought ({name} step): {cost['visual_thought_ms']} ms for {cost['visual_thought_tokens']} "
+              f"tokens in one forward vs {cost['decode_step_ms']} ms per decode step -> "
+              f"{cost['visual_thought_vs_step']} steps")
+    figures["visual_thought_vs_step"] = figures[f"visual_thought_vs_step_{headline}"]
     # What the chunk buys over feeding a thought token by token (as generate() would have to):
     figures["visual_thought_vs_token_by_token"] = round(
         figures["visual_thought_vs_step"] / figures["visual_thought_tokens"], 3
     )
-    figures.update(outside_model_share(args.checkpoint, args.plan_tokens, args.repeats))
-    print(f"/plan of {figures['plan_tokens']} tokens: {figures['plan_wall_ms']} ms wall, "
+    figures.update(outside_model_share(args.checkpoint, args.plan_tokens, args.repeats, headline == "compiled"))
+    print(f"/plan of {figures['plan_tokens']} tokens ({headline} step): {figures['plan_wall_ms']} ms wall, "
           f"{figures['plan_model_ms']} ms in the model -> outside share {figures['outside_model_share']:.2%}")
     figures["targets"] = {"runtime_vs_generate": ">= 4", "visual_thought_vs_step": "<= 2",
                           "outside_model_share": "<= 0.05"}

@@ -22,8 +22,9 @@ Forwards: the prefill (image, M-RoPE grid positions, DeepStack) and every chunk 
 the close of the reasoning section) run the model's own forward. A single text token runs ``Decoder.one_token_step``:
 the same decoder layers, final norm and lm_head with their weights, minus what one token does not need — the
 causal-mask construction (one query attends to every filled cache slot), the rotary computation (the request's
-cos/sin are computed once, by the model's rotary module) and the per-call output bookkeeping. On a CPU those are
-most of a step: eager PyTorch ops cost a few microseconds each, and the model's forward is ~580 of them.
+cos/sin are computed once, by the model's rotary module) and the forward's argument and output handling. On a CPU
+that overhead is most of a step: an eager PyTorch op costs a few microseconds whatever its size, and a step of the
+tiny model is a few hundred of them.
 ``Decoder(compile_step=True)`` also compiles that step with ``torch.compile`` at warm-up, and keeps the eager one when
 compiling fails or the compiled step disagrees with it.
 
@@ -188,7 +189,7 @@ class Decoder:
 
         One graph serves every request: the cache length is marked dynamic (requests differ in prompt and budget,
         caches grow), every other shape is fixed. On a CPU the C++ wrapper and skipping the guards on the modules
-        (frozen for inference) take ~0.2 ms of Python off each step. The graph reads the weights at every call, so
+        (frozen for inference) take ~0.3 ms of Python off each step of the tiny model. The graph reads the weights at every call, so
         a second planner of the same architecture runs it with its own weights; one of another architecture gets
         the graph too (the module guards are skipped), fails the check below and decodes eagerly.
         """
