@@ -207,6 +207,8 @@ class Decoder:
             )
         except Exception as exc:  # no C++ compiler, an unsupported backend, an inductor bug: decode eagerly
             self.step = self.one_token_step
+            while exc.__cause__ is not None:  # dynamo wraps the backend's error, which names the problem
+                exc = exc.__cause__
             first_line = (str(exc).strip().splitlines() or [""])[0]  # inductor appends pages of hints
             log.warning("torch.compile of the decode step failed, decoding eagerly: %s: %s", type(exc).__name__,
                         first_line)

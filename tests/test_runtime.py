@@ -173,8 +173,13 @@ def has_cpp_compiler() -> bool:
     return shutil.which(os.environ.get("CXX", "g++")) is not None
 
 
+# inductor's own use of torch.jit.script_method warns; that is torch's business, not this test's
+INDUCTOR_WARNS = pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not has_cpp_compiler(), reason="torch.compile on a CPU needs a C++ compiler")
+@INDUCTOR_WARNS
 def test_compiled_step_matches_the_full_forward_and_never_recompiles(tiny_checkpoint, overfit):
     """The compiled one-token step (as ``--compile-decode`` warms it up) is the same model: the chunk-equivalence
     check holds with it, a plan decodes to the eager decoder's trace, and new cache lengths reuse its one graph."""
@@ -192,6 +197,7 @@ def test_compiled_step_matches_the_full_forward_and_never_recompiles(tiny_checkp
             assert compiled.plan(request(**kw), scene_image()).trace == overfit.plan(request(**kw), scene_image()).trace
 
 
+@INDUCTOR_WARNS
 def test_step_stays_eager_when_it_cannot_compile(tiny_checkpoint, monkeypatch, caplog):
     """No working C++ compiler (the inductor CPU backend's need): the warm-up logs it and decoding stays eager."""
     import torch._functorch.config
