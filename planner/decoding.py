@@ -54,7 +54,7 @@ from tokenizers.decoders import DecodeStream
 from transformers import StaticCache
 
 from .grammar import ANSWER_CLOSE, ANSWER_OPEN, THINK_CLOSE, THINK_OPEN, PromptStyle, split_output
-from .grammar import _STEP_MARK as STEP_MARK  # the grammar's own step marker, so runtime and parser agree
+from .grammar import STEP_MARK  # the grammar's own step marker, so runtime and parser agree
 from .interface import check_deadline
 from .modeling import ModelLoadError, PlannerModel, single_token_id
 

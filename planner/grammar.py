@@ -28,8 +28,8 @@ ANSWER_OPEN, ANSWER_CLOSE = "<answer>", "</answer>"
 ARITY = {"open": 1, "pick": 1, "place": 4}
 COORD_MIN, COORD_MAX = 0.0, 1000.0
 
-_VT_SPAN = re.compile(re.escape(VT_START) + r"(?:" + re.escape(VT_PAD) + r")*" + re.escape(VT_END))
-_STEP_MARK = re.compile(r"Step\s+(\d+)\s*:", re.IGNORECASE)
+VT_SPAN = re.compile(re.escape(VT_START) + r"(?:" + re.escape(VT_PAD) + r")*" + re.escape(VT_END))
+STEP_MARK = re.compile(r"Step\s+(\d+)\s*:", re.IGNORECASE)
 _ANSWER_LINE = re.compile(r"^[ \t*#]*answer[ \t*]*:[ \t*]*", re.IGNORECASE | re.MULTILINE)
 _BULLET = re.compile(r"^(?:[-*\u2022]\s*|\d+\s*[.)]\s*)")
 _CALL = re.compile(r"^(?P<op>[A-Za-z_]\w*)\s*\((?P<args>.*)\)\s*[;.,]?$", re.DOTALL)
@@ -131,13 +131,13 @@ class ParsedOutput:
 
 def parse_steps(reasoning: str) -> list[TraceStep]:
     """Split reasoning into ``Step k:`` steps; each step's text has its visual-thought spans removed."""
-    marks = list(_STEP_MARK.finditer(reasoning))
+    marks = list(STEP_MARK.finditer(reasoning))
     steps = []
     for i, mark in enumerate(marks):
         end = marks[i + 1].start() if i + 1 < len(marks) else len(reasoning)
         chunk = reasoning[mark.end() : end]
-        has_vt = _VT_SPAN.search(chunk) is not None
-        text = " ".join(_VT_SPAN.sub(" ", chunk).split())
+        has_vt = VT_SPAN.search(chunk) is not None
+        text = " ".join(VT_SPAN.sub(" ", chunk).split())
         steps.append(TraceStep(index=i + 1, text=text, visual_thought=has_vt))
     return steps
 
@@ -176,7 +176,7 @@ def parse_output(
         reasoning=reasoning,
         answer=answer,
         steps=parse_steps(reasoning),
-        visual_thoughts=len(_VT_SPAN.findall(reasoning)),
+        visual_thoughts=len(VT_SPAN.findall(reasoning)),
     )
     if answer is None:
         expected = "<answer> section" if style == "apivot" else "'Answer:' line"
