@@ -38,7 +38,7 @@ class ModelPlanner(Planner):
         self._info = PlannerInfo(
             name=name,
             kind=self.kind,
-            checkpoint=str(checkpoint_dir),
+            checkpoint=manifest.name,  # the checkpoint as named by its manifest (a server path differs by machine)
             base_model=manifest.base_model,
             adapter=manifest.adapter,
             num_latent_tokens=manifest.num_latent_tokens,

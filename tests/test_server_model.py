@@ -11,7 +11,7 @@ import pytest
 
 from apivot_client import PlannerClient, ServiceUnavailableError
 from apivot_client.models import PlanResponse, SceneObject
-from planner.manifest import content_hash
+from planner.manifest import Manifest, content_hash
 from planner.prompts import build_prompt
 
 from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, plan_body, png_b64, png_bytes, serve
@@ -33,6 +33,7 @@ def test_the_model_planner_answers_the_contract(server, tiny_checkpoint):
     assert response.status_code == 200
     plan = PlanResponse.model_validate(response.json())
     assert plan.planner == model["name"] and plan.checkpoint.hash == content_hash(tiny_checkpoint)
+    assert plan.checkpoint.name == model["checkpoint"] == Manifest.load(tiny_checkpoint).name  # not a server path
     usage = plan.usage
     assert usage.prompt_tokens > usage.image_tokens > 0
     assert usage.completion_tokens == usage.reasoning_tokens + usage.answer_tokens <= SHORT["max_new_tokens"]
