@@ -1,31 +1,84 @@
-"""docs/results.md: the shipped tiny planners against the expert in the harness's closed loop (issue 6).
+"""The project's closed-loop numbers: docs/results.md (issue 6) and the baselines table of docs/baselines.md (issue 7).
 
-    python scripts/results_report.py [--episodes 100] [--suites containment/id sorting/id storing_leftovers/id]
-                                     [--runs runs/results] [--out docs] [--servers 2] [--with-base]
+    python scripts/results_report.py [--episodes 100] [--baseline-episodes 50] [--runs runs/results]
+                                     [--servers 2] [--with-base] [--only NAME ...]
 
-Rows: apivot-tiny in its three inference modes (adaptive, always, never), text-tiny (the text-finetuning baseline),
-optionally the tiny base with no adapter (--with-base; the seed's base-VLM row), and the expert. Each run folder is
-resumed when it exists, so rerunning continues (more --episodes extend the runs). The model runs are spread over
---servers server processes, each serving every checkpoint on one torch thread with the compiled decode step (it
-falls back to eager decoding where it cannot compile), one run at a time per server; the
-report (python -m sim_harness report) then writes docs/results.md with its plots, with docs/results-notes.md (the
-discussion) placed after the table.
+One pool of run folders under --runs feeds both reports:
+- results (containment/id, sorting/id, storing_leftovers/id; --episodes each): apivot-tiny in its three inference
+  modes (adaptive, always, never), text-tiny (the text-finetuning baseline), the expert, and with --with-base the
+  tiny base with no adapter (the seed's base-VLM row);
+- baselines (containment/id, sorting/id): the expert, Random, Fast Downward, the text-prompt tiny (text-tiny) and
+  VLM-TAMP-style with text-tiny as its VLM (--baseline-episodes each; the expert and text-tiny runs are shared).
+
+Every run folder is resumed when it exists, so rerunning continues, and more episodes extend a run. Model runs are
+spread over --servers server processes (each hosts every planner on one torch thread with the compiled decode step,
+which falls back to eager decoding where it cannot compile), one run at a time per server. Then
+`python -m sim_harness report` writes docs/results.md (with docs/results-notes.md, the discussion, after the table)
+and docs/baselines/report.md, whose results table is copied into docs/baselines.md between its markers.
+Wall times per run are appended to <runs>/timings.tsv.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
-CHECKPOINTS = {"apivot-tiny": "checkpoints/apivot-tiny", "text-tiny": "checkpoints/text-tiny",
-               "tiny-base": "checkpoints/tiny-base"}
+PLANNERS = {  # hosted by every server started here
+    "apivot-tiny": "checkpoints/apivot-tiny",
+    "text-tiny": "checkpoints/text-tiny",
+    "tiny-base": "checkpoints/tiny-base",
+    "random": "checkpoints/random",
+    "fast-downward": "checkpoints/fast-downward",
+}
+RESULT_SUITES = ("containment/id", "sorting/id", "storing_leftovers/id")
+BASELINE_SUITES = ("containment/id", "sorting/id")
+MARKS = ("<!-- baselines-report:start -->", "<!-- baselines-report:end -->")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    name: str  # folder under --runs
+    episodes: int
+    command: tuple[str, ...]  # python -m sim_harness <command...>, without --endpoint/--episodes/--out
+    needs_server: bool
+    reports: tuple[str, ...]  # "results" and/or "baselines"
+
+
+def plan_runs(episodes: int, baseline_episodes: int, with_base: bool) -> list[RunSpec]:
+    runs = []
+    for suite in RESULT_SUITES:
+        tag, both = suite.replace("/", "-"), suite in BASELINE_SUITES
+        shared = ("results", "baselines") if both else ("results",)
+        n = max(episodes, baseline_episodes) if both else episodes
+        runs.append(RunSpec(f"expert-{tag}", n, ("expert", "--suite", suite, "--label", "expert"), False, shared))
+        for mode in ("adaptive", "always", "never"):
+            runs.append(RunSpec(f"apivot-{mode}-{tag}", episodes, (
+                "eval", "--suite", suite, "--planner", "apivot-tiny", "--mode", mode,
+                "--label", f"apivot-tiny ({mode})"), True, ("results",)))
+        runs.append(RunSpec(f"text-{tag}", n, ("eval", "--suite", suite, "--planner", "text-tiny",
+                                              "--label", "text-tiny (text SFT)"), True, shared))
+        if with_base:
+            runs.append(RunSpec(f"base-{tag}", episodes, ("eval", "--suite", suite, "--planner", "tiny-base",
+                                                          "--label", "tiny base (no SFT)"), True, ("results",)))
+    for suite in BASELINE_SUITES:
+        tag = suite.replace("/", "-")
+        runs.append(RunSpec(f"random-{tag}", baseline_episodes, (
+            "eval", "--suite", suite, "--planner", "random", "--label", "random"), True, ("baselines",)))
+        runs.append(RunSpec(f"fast-downward-{tag}", baseline_episodes, (
+            "eval", "--suite", suite, "--planner", "fast-downward", "--label", "Fast Downward"), True, ("baselines",)))
+        runs.append(RunSpec(f"vlm-tamp-{tag}", baseline_episodes, (
+            "eval", "--suite", suite, "--harness-planner", "vlm_tamp", "--planner", "text-tiny",
+            "--label", "VLM-TAMP-style (text-tiny)"), True, ("baselines",)))
+    return runs
 
 
 def free_port() -> int:
@@ -37,67 +90,83 @@ def free_port() -> int:
 def start_server(log: Path) -> tuple[subprocess.Popen, str]:
     port = free_port()
     args = [PY, "-m", "server", "--port", str(port), "--torch-threads", "1", "--compile-decode", "--log-level", "warning"]
-    for name, path in CHECKPOINTS.items():
+    for name, path in PLANNERS.items():
         args += ["--checkpoint", f"{name}={path}"]
     return subprocess.Popen(args, cwd=ROOT, stdout=log.open("ab"), stderr=subprocess.STDOUT), f"http://127.0.0.1:{port}"
 
 
-def run(out: Path, episodes: int, *args: str) -> None:
+def execute(spec: RunSpec, runs: Path, endpoint: str | None) -> None:
+    out = runs / spec.name
     resume = ["--resume"] if (out / "manifest.json").is_file() else []
-    command = [PY, "-m", "sim_harness", *args, "--episodes", str(episodes), "--workers", "1", "--out", str(out),
-               "--no-progress", *resume]
+    server = ["--endpoint", endpoint, "--ready-timeout-s", "600"] if spec.needs_server else []
+    command = [PY, "-m", "sim_harness", *spec.command, *server, "--episodes", str(spec.episodes), "--workers", "1",
+               "--out", str(out), "--no-progress", *resume]
     started = time.perf_counter()
     subprocess.run(command, cwd=ROOT, check=True)
-    with (out.parent / "timings.tsv").open("a") as fh:
-        fh.write(f"{out.name}\t{episodes}\t{time.perf_counter() - started:.0f}\n")
+    with (runs / "timings.tsv").open("a") as fh:
+        fh.write(f"{spec.name}\t{spec.episodes}\t{time.perf_counter() - started:.0f}\n")
+
+
+def report(runs: Path, specs: list[RunSpec], which: str, out: Path, markdown: str, title: str, notes: Path | None):
+    folders = [str(runs / s.name) for s in specs if which in s.reports and (runs / s.name / "manifest.json").is_file()]
+    subprocess.run([PY, "-m", "sim_harness", "report", *folders, "--out", str(out), "--markdown", markdown,
+                    "--title", title, *(["--notes", str(notes)] if notes and notes.is_file() else [])],
+                   cwd=ROOT, check=True)
+    return out / markdown
+
+
+def copy_table_into(report_md: Path, doc: Path) -> None:
+    """The report's first table (with the sentence that explains it) replaces what docs/baselines.md holds between
+    its markers."""
+    lines = report_md.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("Success is the share"))
+    end = next(i for i in range(start + 2, len(lines)) if lines[i].startswith("|") and not lines[i + 1].startswith("|"))
+    head, _, rest = doc.read_text().partition(MARKS[0])
+    _, _, tail = rest.partition(MARKS[1])
+    link = os.path.relpath(report_md, doc.parent)
+    body = "\n".join([MARKS[0], f"By `scripts/results_report.py`; runs and plots: [{link}]({link}).", "",
+                      *lines[start : end + 1], MARKS[1]])
+    tmp = doc.with_name(doc.name + ".tmp")
+    tmp.write_text(head + body + tail)
+    os.replace(tmp, doc)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--suites", nargs="+", default=["containment/id", "sorting/id", "storing_leftovers/id"])
+    parser.add_argument("--baseline-episodes", type=int, default=50)
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "results")
-    parser.add_argument("--out", type=Path, default=ROOT / "docs")
     parser.add_argument("--servers", type=int, default=2)
     parser.add_argument("--with-base", action="store_true", help="also the tiny base with no adapter")
+    parser.add_argument("--only", nargs="*", help="run only these run names (the reports still cover all)")
     args = parser.parse_args()
     args.runs.mkdir(parents=True, exist_ok=True)
+    specs = plan_runs(args.episodes, args.baseline_episodes, args.with_base)
+    todo = [s for s in specs if not args.only or s.name in args.only]
 
-    model_runs = []  # (folder, eval arguments without --endpoint)
-    for suite in args.suites:
-        tag = suite.replace("/", "-")
-        for mode in ("adaptive", "always", "never"):
-            model_runs.append((args.runs / f"apivot-{mode}-{tag}", ["--suite", suite, "--planner", "apivot-tiny",
-                               "--mode", mode, "--label", f"apivot-tiny ({mode})"]))
-        model_runs.append((args.runs / f"text-{tag}", ["--suite", suite, "--planner", "text-tiny",
-                           "--label", "text-tiny (text SFT)"]))
-        if args.with_base:
-            model_runs.append((args.runs / f"base-{tag}", ["--suite", suite, "--planner", "tiny-base",
-                               "--label", "tiny base (no SFT)"]))
-    for suite in args.suites:
-        run(args.runs / f"expert-{suite.replace('/', '-')}", args.episodes, "expert", "--suite", suite,
-            "--label", "expert")
+    for spec in (s for s in todo if not s.needs_server):
+        execute(spec, args.runs, None)
+    served = [s for s in todo if s.needs_server]
+    if served:
+        servers = [start_server(args.runs / f"server-{i}.log") for i in range(args.servers)]
+        try:
+            def lane(i: int) -> None:
+                for spec in served[i :: len(servers)]:
+                    execute(spec, args.runs, servers[i][1])
 
-    servers = [start_server(args.runs / f"server-{i}.log") for i in range(args.servers)]
-    try:
-        def lane(i: int) -> None:
-            _, endpoint = servers[i]
-            for out, eval_args in model_runs[i :: len(servers)]:
-                run(out, args.episodes, "eval", "--endpoint", endpoint, "--ready-timeout-s", "600", *eval_args)
+            with ThreadPoolExecutor(len(servers)) as pool:
+                for future in [pool.submit(lane, i) for i in range(len(servers))]:
+                    future.result()
+        finally:
+            for process, _ in servers:
+                process.terminate()
+                process.wait(timeout=30)
 
-        with ThreadPoolExecutor(len(servers)) as pool:
-            for future in [pool.submit(lane, i) for i in range(len(servers))]:
-                future.result()
-    finally:
-        for process, _ in servers:
-            process.terminate()
-            process.wait(timeout=30)
-
-    folders = sorted(str(p) for p in args.runs.iterdir() if (p / "manifest.json").is_file())
-    notes = ROOT / "docs" / "results-notes.md"
-    subprocess.run([PY, "-m", "sim_harness", "report", *folders, "--out", str(args.out), "--markdown", "results.md",
-                    "--title", "Results: tiny APIVOT in the closed loop",
-                    *(["--notes", str(notes)] if notes.is_file() else [])], cwd=ROOT, check=True)
+    report(args.runs, specs, "results", ROOT / "docs", "results.md", "Results: the tiny planners in the closed loop",
+           ROOT / "docs" / "results-notes.md")
+    baselines = report(args.runs, specs, "baselines", ROOT / "docs" / "baselines", "report.md",
+                       "Baselines behind the /plan contract", None)
+    copy_table_into(baselines, ROOT / "docs" / "baselines.md")
 
 
 if __name__ == "__main__":
