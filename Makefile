@@ -4,10 +4,11 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 CHECKPOINT ?= checkpoints/apivot-tiny
+ALSO_SERVE ?= text-tiny=checkpoints/text-tiny
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: setup test test-fast serve demo openapi bench clean
+.PHONY: setup test test-fast serve demo tiny-checkpoints results openapi clean
 
 setup: $(STAMP)
 
@@ -22,11 +23,21 @@ test: setup
 test-fast: setup
 	$(PY) -m pytest -q -m "not slow"
 
+# The default planner first; text-tiny (the text-finetuning baseline) beside it, chosen per request by `planner`
+# (ALSO_SERVE= serves CHECKPOINT alone).
 serve: setup
-	$(PY) -m server --checkpoint $(CHECKPOINT) --host $(HOST) --port $(PORT)
+	$(PY) -m server --checkpoint $(CHECKPOINT) $(addprefix --checkpoint ,$(ALSO_SERVE)) --host $(HOST) --port $(PORT)
 
 demo: setup
 	$(PY) scripts/demo.py --checkpoint $(CHECKPOINT)
+
+# Retrain checkpoints/{tiny-base,apivot-tiny,text-tiny} from scratch (data generation included): configs/tiny/.
+tiny-checkpoints: setup
+	$(PY) scripts/make_tiny_checkpoints.py
+
+# Every closed-loop number in docs/results.md and docs/baselines.md (resumable; hours on 2 cores).
+results: setup
+	$(PY) scripts/results_report.py
 
 openapi: setup
 	$(PY) -m server openapi --out openapi.yaml
