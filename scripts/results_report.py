@@ -11,8 +11,8 @@ One pool of run folders under --runs feeds both reports:
   VLM-TAMP-style with text-tiny as its VLM (--baseline-episodes each; the expert and text-tiny runs are shared).
 
 Every run folder is resumed when it exists, so rerunning continues, and more episodes extend a run. Model runs are
-spread over --servers server processes (each hosts every planner on one torch thread with the compiled decode step,
-which falls back to eager decoding where it cannot compile), one run at a time per server. Then
+spread over --servers server processes (each hosts the planners the selected runs call, on one torch thread with the
+compiled decode step, which falls back to eager decoding where it cannot compile), one run at a time per server. Then
 `python -m sim_harness report` writes docs/results.md (with docs/results-notes.md, the discussion, after the table)
 and docs/baselines/report.md, whose results table is copied into docs/baselines.md between its markers.
 Wall times per run are appended to <runs>/timings.tsv.
@@ -49,7 +49,7 @@ class RunSpec:
     name: str  # folder under --runs
     episodes: int
     command: tuple[str, ...]  # python -m sim_harness <command...>, without --endpoint/--episodes/--out
-    needs_server: bool
+    planner: str | None  # the hosted planner it calls (None: in-process, no server)
     reports: tuple[str, ...]  # "results" and/or "baselines"
 
 
@@ -59,25 +59,25 @@ def plan_runs(episodes: int, baseline_episodes: int, with_base: bool) -> list[Ru
         tag, both = suite.replace("/", "-"), suite in BASELINE_SUITES
         shared = ("results", "baselines") if both else ("results",)
         n = max(episodes, baseline_episodes) if both else episodes
-        runs.append(RunSpec(f"expert-{tag}", n, ("expert", "--suite", suite, "--label", "expert"), False, shared))
+        runs.append(RunSpec(f"expert-{tag}", n, ("expert", "--suite", suite, "--label", "expert"), None, shared))
         for mode in ("adaptive", "always", "never"):
             runs.append(RunSpec(f"apivot-{mode}-{tag}", episodes, (
-                "eval", "--suite", suite, "--planner", "apivot-tiny", "--mode", mode,
-                "--label", f"apivot-tiny ({mode})"), True, ("results",)))
-        runs.append(RunSpec(f"text-{tag}", n, ("eval", "--suite", suite, "--planner", "text-tiny",
-                                              "--label", "text-tiny (text SFT)"), True, shared))
+                "eval", "--suite", suite, "--mode", mode, "--label", f"apivot-tiny ({mode})"), "apivot-tiny",
+                ("results",)))
+        runs.append(RunSpec(f"text-{tag}", n, ("eval", "--suite", suite, "--label", "text-tiny (text SFT)"),
+                            "text-tiny", shared))
         if with_base:
-            runs.append(RunSpec(f"base-{tag}", episodes, ("eval", "--suite", suite, "--planner", "tiny-base",
-                                                          "--label", "tiny base (no SFT)"), True, ("results",)))
+            runs.append(RunSpec(f"base-{tag}", episodes, ("eval", "--suite", suite, "--label", "tiny base (no SFT)"),
+                                "tiny-base", ("results",)))
     for suite in BASELINE_SUITES:
         tag = suite.replace("/", "-")
-        runs.append(RunSpec(f"random-{tag}", baseline_episodes, (
-            "eval", "--suite", suite, "--planner", "random", "--label", "random"), True, ("baselines",)))
+        runs.append(RunSpec(f"random-{tag}", baseline_episodes, ("eval", "--suite", suite, "--label", "random"),
+                            "random", ("baselines",)))
         runs.append(RunSpec(f"fast-downward-{tag}", baseline_episodes, (
-            "eval", "--suite", suite, "--planner", "fast-downward", "--label", "Fast Downward"), True, ("baselines",)))
+            "eval", "--suite", suite, "--label", "Fast Downward"), "fast-downward", ("baselines",)))
         runs.append(RunSpec(f"vlm-tamp-{tag}", baseline_episodes, (
-            "eval", "--suite", suite, "--harness-planner", "vlm_tamp", "--planner", "text-tiny",
-            "--label", "VLM-TAMP-style (text-tiny)"), True, ("baselines",)))
+            "eval", "--suite", suite, "--harness-planner", "vlm_tamp", "--label", "VLM-TAMP-style (text-tiny)"),
+            "text-tiny", ("baselines",)))
     return runs
 
 
@@ -87,18 +87,18 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def start_server(log: Path) -> tuple[subprocess.Popen, str]:
+def start_server(log: Path, planners: list[str]) -> tuple[subprocess.Popen, str]:
     port = free_port()
     args = [PY, "-m", "server", "--port", str(port), "--torch-threads", "1", "--compile-decode", "--log-level", "warning"]
-    for name, path in PLANNERS.items():
-        args += ["--checkpoint", f"{name}={path}"]
+    for name in planners:
+        args += ["--checkpoint", f"{name}={PLANNERS[name]}"]
     return subprocess.Popen(args, cwd=ROOT, stdout=log.open("ab"), stderr=subprocess.STDOUT), f"http://127.0.0.1:{port}"
 
 
 def execute(spec: RunSpec, runs: Path, endpoint: str | None) -> None:
     out = runs / spec.name
     resume = ["--resume"] if (out / "manifest.json").is_file() else []
-    server = ["--endpoint", endpoint, "--ready-timeout-s", "600"] if spec.needs_server else []
+    server = ["--endpoint", endpoint, "--planner", spec.planner, "--ready-timeout-s", "600"] if spec.planner else []
     command = [PY, "-m", "sim_harness", *spec.command, *server, "--episodes", str(spec.episodes), "--workers", "1",
                "--out", str(out), "--no-progress", *resume]
     started = time.perf_counter()
@@ -144,11 +144,12 @@ def main() -> None:
     specs = plan_runs(args.episodes, args.baseline_episodes, args.with_base)
     todo = [s for s in specs if not args.only or s.name in args.only]
 
-    for spec in (s for s in todo if not s.needs_server):
+    for spec in (s for s in todo if s.planner is None):
         execute(spec, args.runs, None)
-    served = [s for s in todo if s.needs_server]
+    served = [s for s in todo if s.planner is not None]
     if served:
-        servers = [start_server(args.runs / f"server-{i}.log") for i in range(args.servers)]
+        hosted = sorted({s.planner for s in served}, key=list(PLANNERS).index)
+        servers = [start_server(args.runs / f"server-{i}.log", hosted) for i in range(args.servers)]
         try:
             def lane(i: int) -> None:
                 for spec in served[i :: len(servers)]:
