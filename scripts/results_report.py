@@ -138,11 +138,15 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "results")
     parser.add_argument("--servers", type=int, default=2)
     parser.add_argument("--with-base", action="store_true", help="also the tiny base with no adapter")
-    parser.add_argument("--only", nargs="*", help="run only these run names (the reports still cover all)")
+    parser.add_argument("--only", nargs="+", help="run only these run names (the reports still cover all)")
+    parser.add_argument("--report-only", action="store_true", help="run nothing; write the reports from the runs")
     args = parser.parse_args()
     args.runs.mkdir(parents=True, exist_ok=True)
     specs = plan_runs(args.episodes, args.baseline_episodes, args.with_base)
-    todo = [s for s in specs if not args.only or s.name in args.only]
+    unknown = set(args.only or ()) - {s.name for s in specs}
+    if unknown:
+        parser.error(f"unknown run names: {', '.join(sorted(unknown))}")
+    todo = [] if args.report_only else [s for s in specs if not args.only or s.name in args.only]
 
     for spec in (s for s in todo if s.planner is None):
         execute(spec, args.runs, None)
