@@ -98,35 +98,45 @@ def _copy_into_place(build, dest: Path) -> None:
     tmp.rename(dest)
 
 
-def package(runs: dict[str, Path], dest: Path) -> None:
-    """The shipped layout: one base, and two adapters (plus f_phi) that name it."""
-    pretrain = Manifest.load(runs["pretrain"])
+def package_base(pretrain_run: Path, dest: Path) -> None:
+    """checkpoints/tiny-base: the pretrained base, servable as it is (text prompt, no adapter)."""
+    pretrain = Manifest.load(pretrain_run)
 
-    def base(tmp: Path) -> None:
-        shutil.copytree(runs["pretrain"] / pretrain.base_model, tmp / "base")
-        shutil.copy2(runs["pretrain"] / pretrain.projection_head, tmp / pretrain.projection_head)
+    def build(tmp: Path) -> None:
+        shutil.copytree(pretrain_run / pretrain.base_model, tmp / "base")
+        shutil.copy2(pretrain_run / pretrain.projection_head, tmp / pretrain.projection_head)
         pretrain.model_copy(update={
             "name": "tiny-base",
+            "base_model": "base",
             "notes": "Tiny Qwen3-VL base, pretrained here on text-only traces of containment/train and sorting/train "
                      "(make tiny-checkpoints); with no adapter and the text prompt it is the seed's base-VLM baseline.",
         }).save(tmp)
 
-    _copy_into_place(base, dest / "tiny-base")
-    for key, name in (("apivot", "apivot-tiny"), ("text", "text-tiny")):
-        run = runs[key]
-        manifest = Manifest.load(run)
+    _copy_into_place(build, dest / "tiny-base")
 
-        def adapter(tmp: Path, run=run, manifest=manifest, name=name) -> None:
-            shutil.copytree(run / manifest.adapter, tmp / manifest.adapter)
-            shutil.copy2(run / manifest.projection_head, tmp / manifest.projection_head)
-            manifest.model_copy(update={
-                "name": name,
-                "base_model": "../tiny-base/base",
-                "processor": None,
-                "notes": f"{manifest.notes}; base: checkpoints/tiny-base (make tiny-checkpoints)",
-            }).save(tmp)
 
-        _copy_into_place(adapter, dest / name)
+def package_adapter(run: Path, name: str, dest: Path) -> None:
+    """checkpoints/<name>: a run's LoRA adapter and f_phi, naming the shared base ../tiny-base/base."""
+    manifest = Manifest.load(run)
+
+    def build(tmp: Path) -> None:
+        shutil.copytree(run / manifest.adapter, tmp / manifest.adapter)
+        shutil.copy2(run / manifest.projection_head, tmp / manifest.projection_head)
+        manifest.model_copy(update={
+            "name": name,
+            "base_model": "../tiny-base/base",
+            "processor": None,
+            "notes": f"{manifest.notes}; base: checkpoints/tiny-base (make tiny-checkpoints)",
+        }).save(tmp)
+
+    _copy_into_place(build, dest / name)
+
+
+def package(runs: dict[str, Path], dest: Path) -> None:
+    """The shipped layout: one base, and two adapters (plus f_phi) that name it."""
+    package_base(runs["pretrain"], dest)
+    package_adapter(runs["apivot"], "apivot-tiny", dest)
+    package_adapter(runs["text"], "text-tiny", dest)
 
 
 def main() -> None:
