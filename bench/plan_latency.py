@@ -6,7 +6,7 @@
    suppressed (the runtime never samples visual-thought pads/ends or image tokens; ``suppress_tokens`` does that
    for ``generate``). The token sequences are checked to be identical. Per-token cost = decode time / decode
    forwards: the runtime feeds each of its N tokens; ``generate`` runs N - 1 forwards after its prefill, timed as
-   t(N) - t(1). The runtime runs twice, interleaved with ``generate``: with the eager one-token step (the server's
+   t(N) - t(1). The runtime runs twice, interleaved with ``generate``: with the eager cached step (the server's
    default) and with the step compiled at warm-up (``--compile-decode``; its compile time is reported, not
    counted). All run on a worker thread, as in the server.
 2. One visual thought (``<|vt_start|>`` + K pads + ``<|vt_end|>`` as one chunk) vs one decode step, both one

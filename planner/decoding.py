@@ -18,19 +18,21 @@ style masks the visual-thought and think tokens. ``max_reasoning_tokens`` bounds
 spent the runtime closes it (``</think><answer>\\n``, or ``\\nAnswer:\\n`` for the text style) and the model writes
 the answer. ``max_new_tokens`` bounds everything (finish_reason ``length``).
 
-Forwards: the prefill (image, M-RoPE grid positions, DeepStack) and every chunk of several tokens (a visual thought,
-the close of the reasoning section) run the model's own forward. A single text token runs ``Decoder.one_token_step``:
-the same decoder layers, final norm and lm_head with their weights, minus what one token does not need — the
-causal-mask construction (one query attends to every filled cache slot), the rotary computation (the request's
+Forwards: the prefill (image, M-RoPE grid positions, DeepStack) runs the model's own forward. Every later feed — a
+text token, a visual thought, the close of the reasoning section — runs ``Decoder.cached_step``: the same decoder
+layers, final norm and lm_head with their weights, minus what a cached feed does not need — the causal-mask
+construction (the mask is the filled cache slots, causal within the chunk), the rotary computation (the request's
 cos/sin are computed once, by the model's rotary module) and the forward's argument and output handling. On a CPU
 that overhead is most of a step: an eager PyTorch op costs a few microseconds whatever its size, and a step of the
 tiny model is a few hundred of them.
-``Decoder(compile_step=True)`` also compiles that step with ``torch.compile`` at warm-up, and keeps the eager one when
-compiling fails or the compiled step disagrees with it.
+``Decoder(compile_step=True)`` also compiles that step with ``torch.compile`` at warm-up for the two shapes decoding
+repeats — one token and one visual thought (K + 2 tokens) — and keeps the eager one when compiling fails or the
+compiled step disagrees with it. Without the second graph a compiled plan would pay ~5 compiled token steps per
+visual thought; with it a visual thought costs about as much as one or two.
 
 The KV cache is transformers' ``StaticCache``: preallocated slots written in place, not tensors concatenated at every
-step. Slots past the fed tokens are padding; the model's own forward masks them causally, and the one-token step
-attends through ``CachedSequence.filled``. Every forward attends over all allocated slots, so the cache starts with
+step. Slots past the fed tokens are padding; the prefill masks them causally, and the cached step attends through
+``CachedSequence.filled``. Every forward attends over all allocated slots, so the cache starts with
 room for the prompt and an allotment of generated tokens and doubles the allotment when it fills. ``always``
 mode's rewind is a crop. A compiled step sees fixed shapes but the cache length, which is marked dynamic.
 
@@ -61,7 +63,7 @@ from .modeling import ModelLoadError, PlannerModel, single_token_id
 log = logging.getLogger(__name__)
 
 Mode = str  # "adaptive" | "always" | "never"
-# RoPE variants whose frequencies depend on the longest position of each call: a one-token step and a full forward
+# RoPE variants whose frequencies depend on the longest position of each call: a cached step and a full forward
 # would rotate the same position differently, so the cache would not be the teacher-forced pass.
 _LENGTH_DEPENDENT_ROPE = ("dynamic", "longrope")
 
@@ -106,7 +108,7 @@ class DecodeOutput:
 class Decoder:
     """Decodes planner traces with a loaded ``PlannerModel``. Stateless between requests; safe to share.
 
-    ``compile_step``: compile the one-token step at ``warmup`` (~15 s on a 2-core CPU, a few seconds once inductor's
+    ``compile_step``: compile the cached step at ``warmup`` (~15 s on a 2-core CPU, a few seconds once inductor's
     on-disk cache holds the graph; on a CPU inductor needs a C++ compiler). Without it, or when compiling fails,
     the step runs eagerly.
     """
@@ -141,7 +143,7 @@ class Decoder:
             raise ModelLoadError(f"rope_type {rope_type!r} rescales its frequencies with the sequence length; the "
                                  "decode loop needs position embeddings that do not change as the sequence grows")
         self.compile_step = compile_step
-        self.step = self.one_token_step  # the compiled twin replaces it at warm-up when asked for and when it works
+        self.step = self.cached_step  # the compiled twin replaces it at warm-up when asked for and when it works
 
     # ------------------------------------------------------------------------------------------------------------
     def encode_prompt(self, image: Image.Image, prompt: str):
@@ -170,43 +172,52 @@ class Decoder:
         if self.compile_step and not self.step_compiled:
             self._compile_step(batch)
 
-    def one_token_step(self, token, cos, sin, filled, cache):
-        """One text token through the decoder stack: the model's own layers, final norm and lm_head.
+    def cached_step(self, tokens, cos, sin, mask, cache):
+        """n tokens through the decoder stack after the cached ones: the model's own layers, final norm and lm_head.
 
-        token [1, 1]; cos, sin [1, 1, h] (its rotary embedding); filled [1, 1, 1, S] (the cache slots it attends to,
-        its own included); cache: the request's StaticCache, which each layer writes its key and value into.
-        Returns the last-layer (post-norm) hidden state [1, 1, d] and the next-token logits [1, V].
+        tokens [1, n]; cos, sin [1, n, h] (their rotary embeddings); mask [1, 1, n, S] (the cache slots each attends
+        to: the filled ones before the chunk and the chunk causally); cache: the request's StaticCache, which each
+        layer writes the chunk's keys and values into.
+        Returns the last-layer (post-norm) hidden states [1, n, d] and the next-token logits [1, V].
         """
         text_model = self.language_model
-        hidden = text_model.embed_tokens(token)  # [1, 1, d]
+        hidden = text_model.embed_tokens(tokens)  # [1, n, d]
         for layer in text_model.layers:
-            hidden = layer(hidden, position_embeddings=(cos, sin), attention_mask=filled, cache=cache)
+            hidden = layer(hidden, position_embeddings=(cos, sin), attention_mask=mask, cache=cache)
         hidden = text_model.norm(hidden)
         return hidden, self.lm_head(hidden[:, -1])
 
-    def _compile_step(self, batch) -> None:
-        """Swap in ``torch.compile(one_token_step)`` if it compiles here and gives the eager step's logits and state.
+    def compiled_shape(self, n: int) -> bool:
+        """Whether an n-token feed takes ``step`` (compiled when it compiled): one token or one visual thought."""
+        return n == 1 or n == self.k + 2
 
-        One graph serves every request: the cache length is marked dynamic (requests differ in prompt and budget,
-        caches grow), every other shape is fixed. On a CPU the C++ wrapper and skipping the guards on the modules
-        (frozen for inference) take ~0.3 ms of Python off each step of the tiny model. The graph reads the weights at every call, so
-        a second planner of the same architecture runs it with its own weights; one of another architecture gets
-        the graph too (the module guards are skipped), fails the check below and decodes eagerly.
+    def _compile_step(self, batch) -> None:
+        """Swap in ``torch.compile(cached_step)`` if it compiles here and gives the eager step's logits and states.
+
+        Two graphs serve every request: one token and one visual thought; the cache length is marked dynamic
+        (requests differ in prompt and budget, caches grow), every other shape is fixed. On a CPU the C++ wrapper and
+        skipping the guards on the modules (frozen for inference) take ~0.3 ms of Python off each step of the tiny
+        model. The graphs read the weights at every call, so a second planner of the same architecture runs them with
+        its own weights; one of another architecture gets them too (the module guards are skipped), fails the check
+        below and decodes eagerly.
         """
         on_cpu = self.bundle.device.type == "cpu"
         options = {"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe, "cpp_wrapper": on_cpu}
-        compiled = torch.compile(self.one_token_step, fullgraph=True, dynamic=False, options=options)
-        reference, trial = CachedSequence(self, batch, capacity=1), CachedSequence(self, batch, capacity=1)
+        compiled = torch.compile(self.cached_step, fullgraph=True, dynamic=False, options=options)
+        span = self.vt.span(self.k)
+        reference = CachedSequence(self, batch, capacity=len(span) + 1)
+        trial = CachedSequence(self, batch, capacity=len(span) + 1)
         token = [int(torch.argmax(reference.logits))]
-        expected = reference.feed(token)  # eager, [1, d]
+        expected = [reference.feed(token), reference.feed(span)]  # eager: [1, d], [K + 2, d]
         started = time.perf_counter()
         try:
             self.step = compiled
-            matches = torch.allclose(trial.feed(token), expected, atol=1e-4) and torch.allclose(
+            got = [trial.feed(token), trial.feed(span)]
+            matches = all(torch.allclose(g, e, atol=1e-4) for g, e in zip(got, expected)) and torch.allclose(
                 trial.logits, reference.logits, atol=1e-4
             )
         except Exception as exc:  # no C++ compiler, an unsupported backend, an inductor bug: decode eagerly
-            self.step = self.one_token_step
+            self.step = self.cached_step
             while exc.__cause__ is not None:  # dynamo wraps the backend's error, which names the problem
                 exc = exc.__cause__
             first_line = (str(exc).strip().splitlines() or [""])[0]  # inductor appends pages of hints
@@ -214,14 +225,14 @@ class Decoder:
                         first_line)
             return
         if not matches:
-            self.step = self.one_token_step
+            self.step = self.cached_step
             log.warning("the compiled decode step disagrees with the eager one beyond 1e-4; decoding eagerly")
             return
         log.info("decode step compiled and checked in %.1f s", time.perf_counter() - started)
 
     @property
     def step_compiled(self) -> bool:
-        return self.step != self.one_token_step
+        return self.step != self.cached_step
 
     @torch.inference_mode()
     def decode(self, batch, settings: DecodeSettings, *, deadline: Optional[float] = None) -> DecodeOutput:
@@ -306,13 +317,15 @@ class CachedSequence:
         chunk = torch.tensor([ids], dtype=torch.long, device=self.filled.device)  # [1, n]
         self.filled[..., self.length : self.length + n] = True
         if n == 1:
-            cos, sin = self.cos[at : at + 1], self.sin[at : at + 1]  # [1, 1, h]
-            hidden, logits = self.decoder.step(chunk, cos, sin, self.filled, self.cache)  # [1, 1, d], [1, V]
+            mask = self.filled  # [1, 1, 1, S]: one query attends to every filled slot, its own included
         else:
-            hidden = self.decoder.language_model(
-                input_ids=chunk, position_ids=self.positions[:, :, at : at + n], cache=self.cache, use_cache=True
-            ).last_hidden_state  # [1, n, d]
-            logits = self.decoder.lm_head(hidden[:, -1])  # [1, V]
+            mask = self.filled.expand(1, 1, n, -1).clone()  # [1, 1, n, S]
+            mask[..., self.length : self.length + n] = torch.ones(n, n, dtype=torch.bool, device=mask.device).tril()
+            torch._dynamo.mark_dynamic(mask, 3)
+        cos = self.cos[at : at + n].transpose(0, 1)  # [1, n, h]
+        sin = self.sin[at : at + n].transpose(0, 1)
+        step = self.decoder.step if self.decoder.compiled_shape(n) else self.decoder.cached_step
+        hidden, logits = step(chunk, cos, sin, mask, self.cache)  # [1, n, d], [1, V]
         self.logits = logits[0].float()
         self.length += n
         return hidden[0]
