@@ -165,7 +165,11 @@ def main() -> None:
         finally:
             for process, _ in servers:
                 process.terminate()
-                process.wait(timeout=30)
+                try:
+                    process.wait(timeout=30)
+                except subprocess.TimeoutExpired:  # stuck in a warm-up or a long call: its results are not needed
+                    process.kill()
+                    process.wait()
 
     report(args.runs, specs, "results", ROOT / "docs", "results.md", "Results: the tiny planners in the closed loop",
            ROOT / "docs" / "results-notes.md")
