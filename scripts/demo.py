@@ -52,7 +52,10 @@ def run(checkpoint: str, timeout_s: float, episodes: int, suite: str) -> int:
     request = PlanRequest.model_validate_json(SAMPLE.read_text())
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    command = [sys.executable, "-m", "server", "--checkpoint", checkpoint, "--port", str(port), "--log-level", "warning"]
+    # One torch thread and the compiled decode step: the closed loop's two harness workers share the cores with the
+    # server, and a two-thread step that waits for a busy core is several times slower (docs/api.md).
+    command = [sys.executable, "-m", "server", "--checkpoint", checkpoint, "--port", str(port), "--log-level", "warning",
+               "--torch-threads", "1", "--compile-decode"]
     print(f"$ {' '.join(command[1:])}", flush=True)
     server = subprocess.Popen(command, cwd=ROOT)
     try:
