@@ -270,12 +270,12 @@ class CachedSequence:
         )
         hidden = out.last_hidden_state  # [1, L, d]
         # Every generated token is text: position t + rope_delta on all three M-RoPE axes. [3, 1, capacity]
-        self.positions = (torch.arange(self.length, self.max_length, device=input_ids.device) + rope_delta[0]).view(
+        positions = (torch.arange(self.length, self.max_length, device=input_ids.device) + rope_delta[0]).view(
             1, 1, -1
         ).expand(3, 1, -1)
         # Their rotary embeddings, by the model's own rotary module, once per request: cos, sin [capacity, 1, h],
-        # so that one token's [1, 1, h] slice has the same strides whatever the capacity (a compiled step checks).
-        cos, sin = decoder.language_model.rotary_emb(hidden, self.positions)  # [1, capacity, h]
+        # so that a feed's [n, 1, h] slice has the same strides whatever the capacity (a compiled step checks).
+        cos, sin = decoder.language_model.rotary_emb(hidden, positions)  # [1, capacity, h]
         self.cos, self.sin = cos.view(-1, 1, cos.shape[-1]), sin.view(-1, 1, sin.shape[-1])
         self.logits: Optional[torch.Tensor] = decoder.lm_head(hidden[0, -1]).float()  # [V]
         self._mark_length_dynamic()
