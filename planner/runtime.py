@@ -59,7 +59,7 @@ class ModelPlanner(Planner):
         compile_decode: bool = False,
     ) -> "ModelPlanner":
         """Load a model checkpoint; nothing is downloaded unless ``allow_download``. ``compile_decode``: compile the
-        one-token decode step at ``warmup`` (see ``planner.decoding``)."""
+        decode step at ``warmup`` (see ``planner.decoding``)."""
         checkpoint_dir = Path(checkpoint_dir)
         manifest = manifest or Manifest.load(checkpoint_dir)
         bundle = load_planner_model(

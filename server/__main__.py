@@ -42,7 +42,7 @@ def serve(
     ),
     compile_decode: bool = typer.Option(
         DEFAULTS.compile_decode,
-        help="Compile model planners' one-token decode step with torch.compile at warm-up (slower start, faster "
+        help="Compile model planners' decode step (one token, one visual thought) with torch.compile at warm-up (slower start, faster "
         "decoding; on a CPU it needs a C++ compiler, and without one the step stays eager).",
     ),
 ) -> None:

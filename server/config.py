@@ -43,7 +43,7 @@ class ServerConfig:
     request_timeout_s: float = 120.0  # from arrival; past it, 504 (the planner gets it as its deadline)
     log_level: str = "info"
     torch_threads: Optional[int] = None  # torch intra-op threads, set before planners load (None: torch's default)
-    compile_decode: bool = False  # model planners compile their one-token decode step at warm-up (torch.compile)
+    compile_decode: bool = False  # model planners compile their decode step (one token, one visual thought) at warm-up (torch.compile)
 
     def validate(self) -> None:
         limits = {

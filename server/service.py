@@ -115,9 +115,9 @@ class PlannerService:
 
     def _load(self, spec: CheckpointSpec) -> None:
         started = time.perf_counter()
-        is_model = Manifest.load(spec.path).kind == "model"
-        options = {"compile_decode": self.config.compile_decode} if is_model else {}  # a model planner's own option
-        planner = load_planner(spec.path, name=spec.name, **options)
+        manifest = Manifest.load(spec.path)
+        options = {"compile_decode": self.config.compile_decode} if manifest.kind == "model" else {}  # a model's own
+        planner = load_planner(spec.path, name=spec.name, manifest=manifest, **options)
         planner.warmup()
         self.workers[planner.name] = PlannerWorker(planner, self.config.queue_size, self.metrics)
         log.info("loaded planner %s (%s) in %.1fs", planner.name, planner.kind, time.perf_counter() - started)
