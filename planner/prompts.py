@@ -1,16 +1,20 @@
-"""The seed's two planning prompts (appendix D.2), filled from a request — and read back.
+"""The planning prompts, filled from a request — and read back.
 
-``apivot`` is the APIVOT planning prompt (a ``<think>`` trace with visual thoughts, then an ``<answer>``);
-``text`` is the text-only VLM prompt (reasoning, then ``Answer:``). The wording is the seed's, kept verbatim so a
-model trained here and the seed's baselines see the same instructions. ``parse_prompt`` inverts ``build_prompt``
-(the OpenAI-compatible route receives filled prompts), using the same templates so the two directions cannot drift.
+Two styles (what the answer looks like): ``apivot`` asks for a ``<think>`` trace with visual thoughts, then an
+``<answer>``; ``text`` for reasoning, then ``Answer:``. Two templates of each (how the instructions are worded):
+``seed`` is the seed's wording (appendix D.2), verbatim, so a model trained here and the seed's baselines see the
+same instructions; ``compact`` states the same fields (goal, primitive actions, object points, facts, arms) and the
+same answer format in ~150 tokens instead of ~700. A checkpoint's manifest names its template; the 8B keeps the
+seed's, a tiny model may train on the compact one, since its fixed instructions are most of every training
+sequence and carry nothing a model trained on this task needs. ``parse_prompt`` inverts ``build_prompt`` (the
+OpenAI-compatible route receives filled prompts), using the same templates so the two directions cannot drift.
 """
 
 from __future__ import annotations
 
 import re
 import string
-from typing import Sequence
+from typing import Literal, Sequence
 
 from apivot_client.models import PRIMITIVE_OPS, PRIMITIVE_SIGNATURES, SceneObject
 
@@ -113,7 +117,34 @@ First, write step-by-step reasoning about how to complete the task, including ta
 Then, write "Answer:" on its own line, followed by the final plan as a list of actions with one action per line."""
 )
 
-TEMPLATES: dict[str, str] = {"apivot": APIVOT_PROMPT, "text": TEXT_PROMPT}
+_COMPACT_HEADER = """Goal: "{goal}"
+Actions: {set_of_actions}
+Objects, center [x, y] in 0-1000:
+{object_id_to_points}
+
+{task_constraints}
+
+Arms: {n_arms}
+"""
+
+COMPACT_APIVOT_PROMPT = (
+    _COMPACT_HEADER
+    + """Answer: <think>Step k: intention, key constraint, modality (a visual thought after the step when a placement must be verified)</think><answer>one action per line</answer>"""
+)
+
+COMPACT_TEXT_PROMPT = (
+    _COMPACT_HEADER
+    + """Answer: step-by-step reasoning, then "Answer:" on its own line and one action per line."""
+)
+
+PromptTemplate = Literal["seed", "compact"]
+PROMPT_TEMPLATES: tuple[str, ...] = ("seed", "compact")
+TEMPLATES: dict[tuple[str, str], str] = {
+    ("apivot", "seed"): APIVOT_PROMPT,
+    ("text", "seed"): TEXT_PROMPT,
+    ("apivot", "compact"): COMPACT_APIVOT_PROMPT,
+    ("text", "compact"): COMPACT_TEXT_PROMPT,
+}
 
 
 def format_objects(objects: Sequence[SceneObject]) -> str:
@@ -139,9 +170,10 @@ def build_prompt(
     constraints: Sequence[str] = (),
     n_arms: int = 1,
     actions: Sequence[str] | None = None,
+    template: PromptTemplate = "seed",
 ) -> str:
-    """Fill one of the two templates from a request's fields."""
-    return TEMPLATES[style].format(
+    """Fill the style's template from a request's fields."""
+    return TEMPLATES[style, template].format(
         goal=goal,
         set_of_actions=format_actions_for_prompt(actions or PRIMITIVE_OPS),
         object_id_to_points=format_objects(objects),
@@ -168,19 +200,18 @@ def _template_pattern(template: str) -> re.Pattern:
     return re.compile("".join(parts), re.DOTALL)
 
 
-_PROMPT_PATTERNS = {style: _template_pattern(template) for style, template in TEMPLATES.items()}
+_PROMPT_PATTERNS = {key: _template_pattern(template) for key, template in TEMPLATES.items()}
 _OBJECT_LINE = re.compile(r"^\s*(?P<name>[^:\s]+)\s*:\s*\[\s*(?P<x>[^,\]]+?)\s*,\s*(?P<y>[^,\]]+?)\s*\]\s*$")
 
 
 def parse_prompt(text: str) -> dict:
-    """The request fields (style, goal, objects, constraints, n_arms, actions) of a prompt filled from a template.
-
-    Values come back as text (points, n_arms) for the caller's request model to validate and coerce.
+    """The request fields (style, template, goal, objects, constraints, n_arms, actions) of a prompt filled from a
+    template. Values come back as text (points, n_arms) for the caller's request model to validate and coerce.
     """
-    found = [(style, m) for style, p in _PROMPT_PATTERNS.items() if (m := p.fullmatch(text.strip()))]
+    found = [(key, m) for key, p in _PROMPT_PATTERNS.items() if (m := p.fullmatch(text.strip()))]
     if not found:
-        raise PromptParseError("the text is not one of the seed's planning prompts (planner.prompts)")
-    style, match = found[0]
+        raise PromptParseError("the text is not one of the planning prompts (planner.prompts)")
+    (style, template), match = found[0]
     ops = sorted(
         (match["set_of_actions"].find(sig), op)
         for op, sig in PRIMITIVE_SIGNATURES.items()
@@ -199,6 +230,7 @@ def parse_prompt(text: str) -> dict:
     constraints = [] if body == "none" else [line.strip().removeprefix("- ").strip() for line in body.splitlines()]
     return {
         "style": style,
+        "template": template,
         "goal": match["goal"],
         "objects": objects,
         "constraints": [c for c in constraints if c],

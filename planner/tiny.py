@@ -94,6 +94,7 @@ class TinySpec:
     num_latent_tokens: int = 16
     projection_hidden_features: Optional[int] = None
     prompt_style: str = "apivot"
+    prompt_template: str = "seed"
     corpus_size: int = 160
     name: str = "tiny-random"
     notes: str = UNTRAINED_NOTE
@@ -330,6 +331,7 @@ def _write_checkpoint(root: Path, spec: TinySpec, seed: int, corpus: Optional[Se
         projection_head="f_phi.safetensors",
         num_latent_tokens=spec.num_latent_tokens,
         prompt_style=spec.prompt_style,  # type: ignore[arg-type]
+        prompt_template=spec.prompt_template,  # type: ignore[arg-type]
         notes=spec.notes,
     ).save(root)
 

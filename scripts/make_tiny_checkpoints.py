@@ -63,9 +63,9 @@ def _complete_checkpoint(folder: Path) -> bool:
 
 
 def tokenizer_corpus(dataset_folders: list[Path]) -> list[str]:
-    """Every prompt (in its example's style) and every trace of the datasets."""
+    """Every prompt (in its example's style, in both templates) and every trace of the datasets."""
     from apivot_client.models import SceneObject
-    from planner.prompts import build_prompt
+    from planner.prompts import PROMPT_TEMPLATES, build_prompt
 
     texts = []
     for folder in dataset_folders:
@@ -73,8 +73,9 @@ def tokenizer_corpus(dataset_folders: list[Path]) -> list[str]:
             for line in fh:
                 ex = json.loads(line)
                 objects = [SceneObject.model_validate(o) for o in ex["objects"]]
-                texts.append(build_prompt(ex["style"], goal=ex["goal"], objects=objects,
-                                          constraints=ex["constraints"], n_arms=ex["n_arms"]))
+                for template in PROMPT_TEMPLATES:
+                    texts.append(build_prompt(ex["style"], goal=ex["goal"], objects=objects,
+                                              constraints=ex["constraints"], n_arms=ex["n_arms"], template=template))
                 texts.append(ex["trace"])
     return texts
 

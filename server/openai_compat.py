@@ -114,6 +114,7 @@ def read_prompt(text: str) -> dict:
     except PromptParseError as exc:
         raise ApiError(422, "unrecognized_prompt", str(exc), field="messages") from None
     fields.pop("style")
+    fields.pop("template")
     return fields
 
 

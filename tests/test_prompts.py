@@ -17,17 +17,19 @@ facts = st.from_regex(r"[a-z]{2,9}_[0-9] (door is (open|closed)|is inside [a-z]{
 @settings(max_examples=80, deadline=None)
 @given(
     st.sampled_from(["apivot", "text"]),
+    st.sampled_from(["seed", "compact"]),
     st.text(alphabet=st.characters(blacklist_categories=("Cs", "Cc")), min_size=1, max_size=80).map(str.strip).filter(bool),
     st.dictionaries(names, points, min_size=1, max_size=8),
     st.lists(facts, max_size=5),
     st.integers(1, 4),
     st.sampled_from([None, ["pick", "place"], ["open", "pick", "place"], ["place"]]),
 )
-def test_parse_prompt_inverts_build_prompt(style, goal, objects, constraints, n_arms, actions):
+def test_parse_prompt_inverts_build_prompt(style, template, goal, objects, constraints, n_arms, actions):
     scene = [SceneObject(name=n, point=p) for n, p in objects.items()]
-    text = build_prompt(style, goal=goal, objects=scene, constraints=constraints, n_arms=n_arms, actions=actions)
+    text = build_prompt(style, goal=goal, objects=scene, constraints=constraints, n_arms=n_arms, actions=actions,
+                        template=template)
     fields = parse_prompt(text)
-    assert fields["style"] == style
+    assert (fields["style"], fields["template"]) == (style, template)
     assert fields["goal"] == goal
     assert [(o["name"], (int(o["point"][0]), int(o["point"][1]))) for o in fields["objects"]] == list(objects.items())
     assert fields["constraints"] == constraints
