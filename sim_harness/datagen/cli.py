@@ -42,6 +42,7 @@ def datagen(
     out: Annotated[Optional[Path], typer.Option(help="Dataset folder (resumed when it exists).")] = None,
     image_size: Annotated[int, typer.Option(help="Square image side in pixels.")] = 448,
     mid_episode: Annotated[bool, typer.Option(help="Also make examples from every intermediate state.")] = True,
+    widen: Annotated[bool, typer.Option(help="Move each reference place point to where it has room to spare.")] = True,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Generate a dataset folder from a suite's expert demonstrations (resumable, deterministic by seed), with its
@@ -54,7 +55,7 @@ def datagen(
         _fail("datagen needs --suite and --out (or a subcommand: variant)")
     try:
         config = GenerationConfig(suite=suite, n=n, seed=seed, workers=workers, image_size=image_size,
-                                  mid_episode=mid_episode)
+                                  mid_episode=mid_episode, widen=widen)
         stats = generate(config, out, progress=progress)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))

@@ -32,6 +32,7 @@ class DemonstrationTask:
     image_size: int
     mid_episode: bool
     out: str  # the dataset folder; images are written under out/images
+    widen: bool = True  # move each place point to where it has room to spare (datagen/clearance.py)
 
 
 def canonical(action: Action) -> Action:
@@ -72,18 +73,24 @@ def demonstrate(task: DemonstrationTask) -> str:
         instance = make_instance(task.suite, task.index, task.seed)
     except SuiteError as exc:  # no solvable draw for this index: counted like any other skipped instance
         return SkippedRecord(index=task.index, suite=task.suite, seed=task.seed, reason=f"suite: {exc}").model_dump_json()
-    return simulate(instance, image_size=task.image_size, mid_episode=task.mid_episode, out=Path(task.out)).model_dump_json()
+    return simulate(instance, image_size=task.image_size, mid_episode=task.mid_episode, out=Path(task.out),
+                    widen=task.widen).model_dump_json()
 
 
-def simulate(instance, *, image_size: int, mid_episode: bool, out: Path) -> DemonstrationLine:
-    """Replay the expert's plan for ``instance`` (its reference plan, or the expert's when it has none), annotate
-    it, and write its observations under ``out/images``."""
+def simulate(instance, *, image_size: int, mid_episode: bool, out: Path, widen: bool = True) -> DemonstrationLine:
+    """Replay the expert's plan for ``instance`` (its reference plan, or the expert's when it has none; with
+    ``widen``, the expert's plan with its place points given room to spare), annotate it, and write its
+    observations under ``out/images``."""
     from sim_harness.env import KitchenEnv
     from sim_harness.expert import ExpertPlanner
 
+    from .clearance import widened_plan
+
     with KitchenEnv(instance, image_size=image_size) as env:
         try:
-            plan = [canonical(a) for a in (instance.reference_plan or ExpertPlanner().plan(env))]
+            expert = ExpertPlanner()
+            raw = widened_plan(env, expert) if widen else (instance.reference_plan or expert.plan(env))
+            plan = [canonical(a) for a in raw]
         except Exception as exc:  # the expert failing on one instance is counted, not fatal to the whole run
             return _skipped(instance, f"expert: {exc!r}"[:500])
         return _replay(env, instance, plan, mid_episode=mid_episode, out=out)

@@ -45,6 +45,7 @@ class GenerationConfig:
     workers: int = 2
     image_size: int = 448
     mid_episode: bool = True  # examples from every intermediate state, not only the initial one
+    widen: bool = True  # reference place points with room to spare (datagen/clearance.py), not the expert's own
 
     def __post_init__(self) -> None:
         if self.n < 1:
@@ -56,7 +57,8 @@ class GenerationConfig:
 
     def identity(self) -> dict[str, Any]:
         """The settings a resumed run must share with the folder it continues (n and workers may change)."""
-        return {"suite": self.suite, "seed": self.seed, "image_size": self.image_size, "mid_episode": self.mid_episode}
+        return {"suite": self.suite, "seed": self.seed, "image_size": self.image_size, "mid_episode": self.mid_episode,
+                "widen": self.widen}
 
 
 def _check_suite(suite: str) -> None:
@@ -111,7 +113,8 @@ def generate(
 
 
 def _task(config: GenerationConfig, out: Path, index: int) -> DemonstrationTask:
-    return DemonstrationTask(config.suite, index, config.seed, config.image_size, config.mid_episode, str(out))
+    return DemonstrationTask(config.suite, index, config.seed, config.image_size, config.mid_episode, str(out),
+                             config.widen)
 
 
 def _simulate(config: GenerationConfig, out: Path, log: DemonstrationLog, bar: tqdm) -> None:
