@@ -11,9 +11,18 @@ generated token, visual-thought tokens included, is text: position ``t + rope_de
 attention-mask path of ``Qwen3VLModel``, and the delta is kept per request rather than on the shared model (the
 model's own ``rope_deltas`` attribute would race between concurrent requests).
 
+Latent feedback (the checkpoint's ``latent_feedback``): with ``none`` the pads enter as the ``<|vt_pad|>``
+embedding and H is only read out. With ``projected``, once a thought's chunk has given H, the span is fed again with
+Z = f_phi(H) [K, d] as the pads' input embeddings — the input path Stage 1 trains with Z_gt — so every later token
+attends to keys and values computed from the imagined future state: two chunk forwards per thought, never K steps.
+The second forward's logits at ``<|vt_end|>`` give the next token; H stays the first forward's.
+
 Modes (per request): ``adaptive`` — the model decides; ``always`` — each ``Step k:`` carries exactly one visual
 thought (the runtime inserts it before the step ends if the model did not, rewinding the cache over the next
-step's marker when needed; a second one is masked); ``never`` — ``<|vt_start|>`` is masked. The ``text`` prompt
+step's marker when needed; a second one is masked); ``oracle`` — as ``always``, and the i-th thought's pads take
+the i-th ground-truth latent Z_gt (the planner's own encoding of a future image) as input instead of being
+generated, for either feedback variant; thoughts past the last oracle latent are generated; ``never`` —
+``<|vt_start|>`` is masked. The ``text`` prompt
 style masks the visual-thought and think tokens. ``max_reasoning_tokens`` bounds the reasoning section: when it is
 spent the runtime closes it (``</think><answer>\\n``, or ``\\nAnswer:\\n`` for the text style) and the model writes
 the answer. ``max_new_tokens`` bounds everything (finish_reason ``length``).
@@ -62,7 +71,8 @@ from .modeling import ModelLoadError, PlannerModel, single_token_id
 
 log = logging.getLogger(__name__)
 
-Mode = str  # "adaptive" | "always" | "never"
+Mode = str  # "adaptive" | "always" | "oracle" | "never"
+ONE_PER_STEP_MODES = ("always", "oracle")  # every step carries exactly one visual thought
 # RoPE variants whose frequencies depend on the longest position of each call: a cached step and a full forward
 # would rotate the same position differently, so the cache would not be the teacher-forced pass.
 _LENGTH_DEPENDENT_ROPE = ("dynamic", "longrope")
@@ -85,8 +95,9 @@ class DecodeSettings:
 class VisualThought:
     token_index: int  # index of its <|vt_start|> among the generated tokens
     step: Optional[int]  # the ``Step k`` it belongs to (None before the first step marker)
-    forced: bool  # inserted by the runtime (mode "always"), not sampled
+    forced: bool  # inserted by the runtime (modes "always" and "oracle"), not sampled
     latent_state: torch.Tensor  # H: [K, d], float32, on the cpu
+    oracle: bool = False  # its pads took a ground-truth latent Z_gt instead of the model's own state
 
 
 @dataclass
@@ -121,6 +132,9 @@ class Decoder:
         self.tokenizer = bundle.tokenizer
         self.k = bundle.num_latent_tokens
         self.vt = bundle.visual_thought_ids
+        self.latent_feedback = bundle.latent_feedback
+        if self.latent_feedback == "projected" and bundle.f_phi is None:
+            raise ModelLoadError("latent_feedback 'projected' needs the checkpoint's projection head f_phi")
         self.style: PromptStyle = bundle.prompt_style  # type: ignore[assignment]
         if self.style == "apivot" and bundle.think_close_id is None:
             raise ModelLoadError(f"the apivot prompt style needs {THINK_CLOSE!r} to be one token of the tokenizer")
@@ -167,21 +181,30 @@ class Decoder:
     def warmup(self, batch) -> None:
         """Prefill, one visual-thought chunk and one token through the cache; then compile the step if asked to."""
         seq = CachedSequence(self, batch, capacity=self.k + 3)
-        seq.feed(self.vt.span(self.k))
+        hidden = seq.feed(self.vt.span(self.k))
+        if self.latent_feedback == "projected":
+            seq.rewind(self.k + 2)
+            seq.feed(self.vt.span(self.k), pad_inputs=self.project(hidden[1 : 1 + self.k]))
         seq.feed([int(torch.argmax(seq.logits))])
         if self.compile_step and not self.step_compiled:
             self._compile_step(batch)
 
-    def cached_step(self, tokens, cos, sin, mask, cache):
-        """n tokens through the decoder stack after the cached ones: the model's own layers, final norm and lm_head.
+    def project(self, latent_state: torch.Tensor) -> torch.Tensor:
+        """Z = f_phi(H): [K, d] -> [K, d_E] (= d for Qwen3-VL), in the model's dtype, as pad input embeddings."""
+        head = self.bundle.f_phi
+        return head(latent_state.to(next(head.parameters()).dtype)).to(self.bundle.dtype)
 
-        tokens [1, n]; cos, sin [1, n, h] (their rotary embeddings); mask [1, 1, n, S] (the cache slots each attends
-        to: the filled ones before the chunk and the chunk causally); cache: the request's StaticCache, which each
-        layer writes the chunk's keys and values into.
+    def cached_step(self, embeds, cos, sin, mask, cache):
+        """n input embeddings through the decoder stack after the cached ones: the model's own layers, final norm
+        and lm_head.
+
+        embeds [1, n, d] (the tokens' embeddings, or Z at a thought's pads); cos, sin [1, n, h] (their rotary
+        embeddings); mask [1, 1, n, S] (the cache slots each attends to: the filled ones before the chunk and the
+        chunk causally); cache: the request's StaticCache, which each layer writes the chunk's keys and values into.
         Returns the last-layer (post-norm) hidden states [1, n, d] and the next-token logits [1, V].
         """
         text_model = self.language_model
-        hidden = text_model.embed_tokens(tokens)  # [1, n, d]
+        hidden = embeds  # [1, n, d]
         for layer in text_model.layers:
             hidden = layer(hidden, position_embeddings=(cos, sin), attention_mask=mask, cache=cache)
         hidden = text_model.norm(hidden)
@@ -208,11 +231,13 @@ class Decoder:
         reference = CachedSequence(self, batch, capacity=len(span) + 1)
         trial = CachedSequence(self, batch, capacity=len(span) + 1)
         token = [int(torch.argmax(reference.logits))]
-        expected = [reference.feed(token), reference.feed(span)]  # eager: [1, d], [K + 2, d]
+        pad_inputs = torch.randn(self.k, self.model.config.text_config.hidden_size, generator=torch.Generator().manual_seed(0))
+        pad_inputs = pad_inputs.to(self.bundle.device, self.bundle.dtype)  # a thought whose pads carry Z
+        expected = [reference.feed(token), reference.feed(span, pad_inputs=pad_inputs)]  # eager: [1, d], [K + 2, d]
         started = time.perf_counter()
         try:
             self.step = compiled
-            got = [trial.feed(token), trial.feed(span)]
+            got = [trial.feed(token), trial.feed(span, pad_inputs=pad_inputs)]
             matches = all(torch.allclose(g, e, atol=1e-4) for g, e in zip(got, expected)) and torch.allclose(
                 trial.logits, reference.logits, atol=1e-4
             )
@@ -235,8 +260,10 @@ class Decoder:
         return self.step != self.cached_step
 
     @torch.inference_mode()
-    def decode(self, batch, settings: DecodeSettings, *, deadline: Optional[float] = None) -> DecodeOutput:
-        return _Run(self, batch, settings, deadline).run()
+    def decode(self, batch, settings: DecodeSettings, *, deadline: Optional[float] = None,
+               oracle_latents: Optional[torch.Tensor] = None) -> DecodeOutput:
+        """``oracle_latents`` [M, K, d]: mode ``oracle``'s ground-truth latents, one per thought in order."""
+        return _Run(self, batch, settings, deadline, oracle_latents).run()
 
 
 class CachedSequence:
@@ -309,12 +336,23 @@ class CachedSequence:
             torch._dynamo.mark_dynamic(layer.values, 2)
         torch._dynamo.mark_dynamic(self.filled, 3)
 
-    def feed(self, ids: list[int]) -> torch.Tensor:
-        """One forward over ``ids`` (n tokens); returns their last-layer hidden states [n, d]."""
+    def feed(self, ids: list[int], *, pad_inputs: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """One forward over ``ids`` (n tokens); returns their last-layer hidden states [n, d].
+
+        ``pad_inputs`` [K, d]: the input embeddings of the chunk's ``<|vt_pad|>`` positions, in order (Z of a
+        thought), instead of the pad token's embedding.
+        """
         n = len(ids)
         self._make_room(n)
         at = self.length - self.prompt_length  # index of the first of them among the generated positions
         chunk = torch.tensor([ids], dtype=torch.long, device=self.filled.device)  # [1, n]
+        embeds = self.decoder.language_model.embed_tokens(chunk)  # [1, n, d]
+        if pad_inputs is not None:
+            pads = chunk[0] == self.decoder.vt.pad  # [n]
+            if int(pads.sum()) != pad_inputs.shape[0]:
+                raise ValueError(f"{int(pads.sum())} pads in the chunk but {pad_inputs.shape[0]} pad inputs")
+            embeds = embeds.clone()
+            embeds[0, pads] = pad_inputs.to(embeds.dtype)
         self.filled[..., self.length : self.length + n] = True
         if n == 1:
             mask = self.filled  # [1, 1, 1, S]: one query attends to every filled slot, its own included
@@ -325,7 +363,7 @@ class CachedSequence:
         cos = self.cos[at : at + n].transpose(0, 1)  # [1, n, h]
         sin = self.sin[at : at + n].transpose(0, 1)
         step = self.decoder.step if self.decoder.compiled_shape(n) else self.decoder.cached_step
-        hidden, logits = step(chunk, cos, sin, mask, self.cache)  # [1, n, d], [1, V]
+        hidden, logits = step(embeds, cos, sin, mask, self.cache)  # [1, n, d], [1, V]
         self.logits = logits[0].float()
         self.length += n
         return hidden[0]
@@ -342,11 +380,14 @@ class CachedSequence:
 class _Run:
     """One request's decoding: sampling, the mode policy, the reasoning budget and the step tracking."""
 
-    def __init__(self, decoder: Decoder, batch, settings: DecodeSettings, deadline: Optional[float]):
+    def __init__(self, decoder: Decoder, batch, settings: DecodeSettings, deadline: Optional[float],
+                 oracle_latents: Optional[torch.Tensor] = None):
         self.d = decoder
         self.settings = settings
         self.deadline = deadline
         self.mode = settings.mode if decoder.style == "apivot" else "never"
+        self.one_per_step = self.mode in ONE_PER_STEP_MODES
+        self.oracle_latents = list(oracle_latents) if self.mode == "oracle" and oracle_latents is not None else []
         self.span_len = decoder.k + 2
         self.forced_span_len = len(decoder.space_ids) + self.span_len  # an inserted thought with its space
         self.prompt_tokens = int(batch["input_ids"].shape[1])
@@ -398,19 +439,19 @@ class _Run:
         return len(self.tokens) + n <= self.settings.max_new_tokens
 
     def _step_needs_vt(self) -> bool:
-        return self.mode == "always" and self.step > 0 and not self.step_has_vt
+        return self.one_per_step and self.step > 0 and not self.step_has_vt
 
     def _vt_allowed(self) -> bool:
         if self.mode == "never" or not self.in_reasoning:
             return False
-        if self.mode == "always" and not self._step_needs_vt():
+        if self.one_per_step and not self._step_needs_vt():
             return False
         return self._room() >= self.span_len and self._fits(self.span_len)
 
     # ---- feeding -------------------------------------------------------------------------------------------------
-    def _feed(self, ids: list[int]) -> torch.Tensor:
+    def _feed(self, ids: list[int], *, pad_inputs: Optional[torch.Tensor] = None) -> torch.Tensor:
         started = time.perf_counter()
-        hidden = self.seq.feed(ids)
+        hidden = self.seq.feed(ids, pad_inputs=pad_inputs)
         self.forward_ms.append((time.perf_counter() - started) * 1e3)
         backend = self.d.tokenizer.backend_tokenizer
         for token in ids:
@@ -434,10 +475,19 @@ class _Run:
             self.finish = "length"
             return
         start = len(self.tokens) + len(prefix)
-        hidden = self._feed(prefix + self.d.vt.span(self.d.k))  # [len(prefix) + K + 2, d]
+        span = self.d.vt.span(self.d.k)
+        oracle = self.oracle_latents.pop(0) if self.oracle_latents else None  # Z_gt [K, d] of this thought
+        hidden = self._feed(prefix + span, pad_inputs=oracle)  # [len(prefix) + K + 2, d]
         offset = len(prefix) + 1
-        latent = hidden[offset : offset + self.d.k].float().cpu()  # H: [K, d]
-        self.visual_thoughts.append(VisualThought(start, self.step or None, forced, latent))
+        latent = hidden[offset : offset + self.d.k]  # H: [K, d]
+        if self.d.latent_feedback == "projected" and oracle is None:
+            # The span again, its pads now carrying Z = f_phi(H): later tokens read the imagined state.
+            started = time.perf_counter()
+            self.seq.rewind(len(span))
+            self.seq.feed(span, pad_inputs=self.d.project(latent))
+            self.forward_ms.append((time.perf_counter() - started) * 1e3)
+        self.visual_thoughts.append(VisualThought(start, self.step or None, forced, latent.float().cpu(),
+                                                  oracle=oracle is not None))
         self.step_has_vt = True
 
     def _give_step_its_visual_thought(self) -> bool:
@@ -550,7 +600,7 @@ class _Run:
             if not self._give_step_its_visual_thought():
                 self._close_reasoning()
             return
-        if self.mode == "always" and self._room() < self.forced_span_len:
+        if self.one_per_step and self._room() < self.forced_span_len:
             self._rewind_to_char(start)  # no budget left to give this step its visual thought: do not start it
             self._close_reasoning()
             return

@@ -72,5 +72,8 @@ class Planner(ABC):
         """Run once before /ready turns true (compile, allocate, touch weights)."""
 
     @abstractmethod
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
-        """Plan for one observation. Must be deterministic for a given request and seed."""
+    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None,
+             oracle_images: Optional[list[Image.Image]] = None) -> PlanResult:
+        """Plan for one observation. Must be deterministic for a given request and seed.
+
+        ``oracle_images``: mode ``oracle``'s decoded future images (only model planners take that mode)."""

@@ -1,9 +1,16 @@
-"""The latent visual state H and the projection head f_phi (seed §3.2, "Visual alignment").
+"""The latent visual state H, the projection head f_phi and the visual targets Z_gt (seed §3.2, "Visual alignment").
 
 A visual thought's latent visual state H (K x d) is the last-layer hidden states at its K ``<|vt_pad|>`` positions.
-Training projects it into the frozen vision encoder's feature space, Z = f_phi(H) (K x d_E), and aligns Z with the
-pooled features of the ground-truth future image. f_phi is not used to decode, but it belongs to the checkpoint, so
-it is saved next to the adapter as one safetensors file whose metadata records its shape.
+Training projects it into the frozen vision encoder's feature space, Z = f_phi(H) (K x d_E), and aligns Z with
+Z_gt, the pooled features of the ground-truth future image. A checkpoint with ``latent_feedback = "projected"`` also
+decodes with Z (``planner.decoding``). f_phi is saved next to the adapter as one safetensors file whose metadata
+records its shape.
+
+Z_gt (``encode_visual_targets``): E is the vision tower up to its patch merger, i.e.
+``get_image_features(...).pooler_output``: one row per merged 2 x 2 patch block, already in the language model's
+width (d_E = d for Qwen3-VL), which is what Stage 1 and the oracle mode write in place of the pads. DeepStack
+features are not part of a thought. Pooling is 2-D over the merged grid (rows in raster order) to a fixed
+sqrt(K) x sqrt(K) grid, so target k always covers the same region of the image.
 """
 
 from __future__ import annotations
@@ -15,8 +22,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
 
+import math
+
 import numpy as np
 import torch
+import torch.nn.functional as F
+from PIL import Image
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
@@ -108,3 +119,45 @@ def decode_latent(latent: Latent) -> np.ndarray:
     if len(raw) != k * d * 4:
         raise ValueError(f"latent data has {len(raw)} bytes, expected {k * d * 4} for shape {latent.shape}")
     return np.frombuffer(raw, dtype="<f4").reshape(k, d).copy()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Visual targets
+
+
+def pool_to_grid(features: torch.Tensor, grid_hw: tuple[int, int], k: int) -> torch.Tensor:
+    """[h*w, d_E] merged-patch features in raster order -> [K, d_E] by adaptive average pooling to sqrt K x sqrt K."""
+    h, w = grid_hw
+    side = math.isqrt(k)
+    grid = features.float().T.reshape(1, -1, h, w)  # [1, d_E, h, w]
+    pooled = F.adaptive_avg_pool2d(grid, (side, side))  # [1, d_E, side, side]
+    return pooled.flatten(2)[0].T.contiguous()  # [K, d_E], row-major over the grid
+
+
+@torch.no_grad()
+def encode_visual_targets(model, processor, images: list[Image.Image], *, k: int, size: Optional[int]) -> torch.Tensor:
+    """Z_gt of each image: [n, K, d_E] float32 on the cpu (the tower runs in the model's dtype, in eval mode).
+
+    ``size``: resize each image to this square first (a run's ``visual_target_size``); None keeps the image's size.
+    """
+    vision = model.model.visual
+    merge = vision.spatial_merge_size
+    device, dtype = next(vision.parameters()).device, next(vision.parameters()).dtype
+    if not images:
+        return torch.empty(0, k, model.config.vision_config.out_hidden_size)
+    if size is not None:
+        images = [im.resize((size, size), Image.Resampling.BICUBIC) for im in images]
+    was_training = vision.training
+    vision.eval()
+    try:
+        pixels = processor.image_processor(images=images, return_tensors="pt")
+        grid = pixels["image_grid_thw"].to(device)  # [n, 3]: (t, h, w) in patches
+        features = model.model.get_image_features(pixels["pixel_values"].to(device, dtype), grid).pooler_output
+    finally:
+        vision.train(was_training)
+    out = []
+    for feats, (t, h, w) in zip(features, grid.tolist()):
+        if t != 1:
+            raise ValueError(f"an image encoded to {t} temporal patches; expected 1")
+        out.append(pool_to_grid(feats, (h // merge, w // merge), k).cpu())
+    return torch.stack(out)

@@ -43,6 +43,13 @@ class Manifest(BaseModel):
     num_latent_tokens: int = Field(16, ge=1, le=256)
     visual_thought_tokens: VisualThoughtTokens = Field(default_factory=VisualThoughtTokens)
     prompt_style: Literal["apivot", "text"] = "apivot"
+    # The instructions' wording (planner.prompts): the seed's verbatim, or the compact one a tiny model trains on.
+    prompt_template: Literal["seed", "compact"] = "seed"
+    # What later tokens read at a visual thought's pads (planner.decoding): "none", the pad embedding's own states;
+    # "projected", the span fed again with Z = f_phi(H) as the pads' inputs.
+    latent_feedback: Literal["none", "projected"] = "none"
+    # Future images are resized to this square before their encoding into Z_gt (training and the oracle mode).
+    visual_target_size: Optional[int] = Field(None, ge=32, le=4096)
     options: dict[str, Any] = Field(default_factory=dict)  # kind-specific settings
     notes: Optional[str] = None
 

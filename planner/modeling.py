@@ -210,6 +210,9 @@ class PlannerModel:
     visual_thought_ids: VisualThoughtTokenIds
     num_latent_tokens: int  # K
     prompt_style: str
+    prompt_template: str
+    latent_feedback: str  # "none" | "projected"
+    visual_target_size: Optional[int]
     stop_ids: frozenset[int]
     think_close_id: Optional[int]
     f_phi: Optional[ProjectionHead]
@@ -269,6 +272,9 @@ def load_planner_model(
         visual_thought_ids=vt_ids,
         num_latent_tokens=manifest.num_latent_tokens,
         prompt_style=manifest.prompt_style,
+        prompt_template=manifest.prompt_template,
+        latent_feedback=manifest.latent_feedback,
+        visual_target_size=manifest.visual_target_size,
         stop_ids=stop_token_ids(model, processor.tokenizer),
         think_close_id=single_token_id(processor.tokenizer, THINK_CLOSE),
         f_phi=f_phi,

@@ -18,7 +18,8 @@ from apivot_client.models import PRIMITIVE_OPS, PlannerInfo, PlanRequest, SceneO
 from .decoding import DecodeOutput, DecodeSettings, Decoder
 from .grammar import parse_output
 from .interface import Planner, PlanResult
-from .latent import encode_latent
+from .errors import PlanRequestError
+from .latent import encode_latent, encode_visual_targets
 from .manifest import Manifest, content_hash
 from .modeling import PlannerModel, load_planner_model
 from .prompts import build_prompt
@@ -43,6 +44,7 @@ class ModelPlanner(Planner):
             adapter=manifest.adapter,
             num_latent_tokens=manifest.num_latent_tokens,
             prompt_style=manifest.prompt_style,
+            prompt_template=manifest.prompt_template,
             hash=content_hash(checkpoint_dir),
         )
 
@@ -90,14 +92,27 @@ class ModelPlanner(Planner):
             constraints=request.constraints,
             n_arms=request.n_arms,
             actions=request.actions,
+            template=self.bundle.prompt_template,  # type: ignore[arg-type]
         )
 
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
+    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None,
+             oracle_images: Optional[list[Image.Image]] = None) -> PlanResult:
         started = time.perf_counter()
         batch = self.decoder.encode_prompt(image, self.prompt(request))
+        oracle_latents = self.oracle_latents(oracle_images) if request.mode == "oracle" else None
         preprocess_ms = (time.perf_counter() - started) * 1e3
-        out = self.decoder.decode(batch, settings_for(request), deadline=deadline)
+        out = self.decoder.decode(batch, settings_for(request), deadline=deadline, oracle_latents=oracle_latents)
         return self._result(request, out, preprocess_ms)
+
+    def oracle_latents(self, images: Optional[list[Image.Image]]) -> torch.Tensor:
+        """Z_gt [M, K, d] of the oracle's future images: this checkpoint's own vision tower, pooled to K exactly as
+        its training targets were (``planner.latent.encode_visual_targets``)."""
+        if not images:
+            raise PlanRequestError("mode 'oracle' needs at least one future image", field="oracle_images")
+        bundle = self.bundle
+        z = encode_visual_targets(bundle.model, bundle.processor, images, k=bundle.num_latent_tokens,
+                                  size=bundle.visual_target_size)
+        return z.to(bundle.device, bundle.dtype)
 
     def _result(self, request: PlanRequest, out: DecodeOutput, preprocess_ms: float) -> PlanResult:
         parsed = parse_output(
@@ -113,6 +128,7 @@ class ModelPlanner(Planner):
             reasoning_tokens=out.reasoning_tokens,
             visual_thought_tokens=span * len(out.visual_thoughts),
             visual_thoughts=len(out.visual_thoughts),
+            oracle_visual_thoughts=sum(vt.oracle for vt in out.visual_thoughts),
             answer_tokens=out.answer_tokens,
             completion_tokens=out.reasoning_tokens + out.answer_tokens,
         )

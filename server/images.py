@@ -28,11 +28,12 @@ class ImageLimits:
     max_pixels: int
 
 
-def _bad(code: str, message: str) -> ApiError:
-    return ApiError(400, code, message, field="image")
+def decode_image(data: str, limits: ImageLimits, field: str = "image") -> Image.Image:
+    """The request field ``field`` (``image``, or ``oracle_images.<i>``) as an RGB image; 400 naming it otherwise."""
 
+    def _bad(code: str, message: str) -> ApiError:
+        return ApiError(400, code, message.replace("image", field, 1), field=field)
 
-def decode_image(data: str, limits: ImageLimits) -> Image.Image:
     encoded = _DATA_URL.sub("", data.strip(), count=1)
     if len(encoded) > 4 * (limits.max_bytes // 3 + 1):
         raise _bad("image_too_large", f"image is over the limit of {limits.max_bytes} bytes")

@@ -151,13 +151,20 @@ class PlannerService:
         arrival = time.perf_counter()
         deadline = time.monotonic() + self.config.request_timeout_s
         worker = self.worker(request.planner)
+        if request.mode == "oracle" and worker.info.kind != "model":
+            raise ApiError(422, "invalid_request", f"mode: planner {worker.planner.name!r} ({worker.info.kind}) has no "
+                           "visual thoughts; mode 'oracle' needs a model planner", field="mode")
         image = await anyio.to_thread.run_sync(decode_image, request.image, self.image_limits)
+        oracle_images = None
+        if request.oracle_images:
+            oracle_images = [await anyio.to_thread.run_sync(decode_image, data, self.image_limits, f"oracle_images.{i}")
+                             for i, data in enumerate(request.oracle_images)]
         decoded = time.perf_counter()
 
         def job() -> _Done:
             started = time.perf_counter()
             check_deadline(deadline)
-            return _Done(started, worker.planner.plan(request, image, deadline=deadline))
+            return _Done(started, worker.planner.plan(request, image, deadline=deadline, oracle_images=oracle_images))
 
         future = worker.submit(job)
         try:

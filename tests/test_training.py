@@ -15,7 +15,7 @@ from planner.decoding import Decoder
 from training.collator import IGNORE, Collator, load_image
 from training.config import ConfigError, TrainConfig, apply_overrides, load_config
 from training.data import DataError, load_examples
-from training.model import CurriculumModel, load_trainee, resolve_base, visual_alignment_loss
+from training.model import CurriculumModel, load_trainee, pad_states, resolve_base, visual_alignment_loss
 from training.targets import build_visual_targets, cache_file, encoder_fingerprint
 
 from test_training_common import ROOT, tiny_config, training_data  # noqa: F401 (fixtures)
@@ -294,7 +294,7 @@ def test_stage2_alignment_loss_falls_over_30_steps(tiny_checkpoint, training_dat
     with torch.no_grad():
         hidden = trainee.qwen.model(**{k: batch[k] for k in ("input_ids", "attention_mask", "mm_token_type_ids",
                                                                  "pixel_values", "image_grid_thw")}).last_hidden_state
-        direct = visual_alignment_loss(hidden, batch["input_ids"], trainee.vt_ids.pad, K, trainee.f_phi,
+        direct = visual_alignment_loss(pad_states(hidden, batch["input_ids"], trainee.vt_ids.pad, K), trainee.f_phi,
                                        batch["visual_targets"])
         pads = batch["input_ids"] == trainee.vt_ids.pad
         z = trainee.f_phi(hidden[pads].view(-1, K, hidden.shape[-1]))

@@ -4,6 +4,8 @@
     python -m training curriculum --config configs/tiny.toml --stage 2 --data data/tiny-always --max-steps 5
     accelerate launch -m training curriculum --config configs/qwen3-vl-8b.toml      (several GPUs)
     python -m training targets --config configs/qwen3-vl-8b.toml                    (encode Z_gt only)
+    python -m training evaluate --checkpoint checkpoints/apivot-tiny --data data/dev/containment --limit 200
+    python -m training probe --checkpoint checkpoints/apivot-tiny --data data/dev/containment-always --limit 100
 
 Exit codes: 0 done (or stages left for a later --stage), 2 a config, dataset or base model that cannot be used,
 130 stopped by SIGINT/SIGTERM after saving (run the same command again to resume), 1 anything else.
@@ -110,6 +112,93 @@ def targets(
     table = build_visual_targets(trainee.qwen, trainee.processor, sorted(paths), k=settings.num_latent_tokens,
                                  size=settings.visual_target_size, cache_dir=settings.cache_dir)
     typer.echo(json.dumps({"images": len(table), "cache": str(settings.cache_dir)}))
+
+
+@app.command()
+def evaluate(
+    checkpoint: Annotated[Path, typer.Option(help="A planner checkpoint folder (planner.json).")],
+    data: Annotated[List[Path], typer.Option(help="Dataset folder of held-out examples (repeatable).")],
+    limit: Annotated[Optional[int], typer.Option(help="Examples to evaluate, spread evenly over the data.")] = None,
+    mode: Annotated[str, typer.Option(help="Inference mode: adaptive, always or never.")] = "adaptive",
+    max_new_tokens: Annotated[int, typer.Option(help="Generation budget per call, as the closed loop sends.")] = 1024,
+    compile_decode: Annotated[bool, typer.Option(help="Compile the decode step (faster on CPU after ~15 s).")] = False,
+    torch_threads: Annotated[Optional[int], typer.Option(help="CPU threads of torch.")] = None,
+    per_example: Annotated[Optional[Path], typer.Option(help="Write one JSON row per example here.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Offline evaluation: the first action on held-out examples, executed in the simulator (one JSON object)."""
+    from .data import DataError
+    from .evaluate import evaluate as run_evaluation
+    from .evaluate import load_dataset_examples, select
+
+    from planner.manifest import ManifestError
+    from planner.modeling import ModelLoadError
+    from planner.registry import load_planner
+
+    if mode not in ("adaptive", "always", "never"):
+        _fail(f"--mode must be adaptive, always or never, got {mode!r}")
+    if limit is not None and limit < 1:
+        _fail(f"--limit must be >= 1, got {limit}")
+    if torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(torch_threads)
+    try:
+        examples = select(load_dataset_examples(data), limit)
+        kwargs = {"compile_decode": compile_decode} if _is_model(checkpoint) else {}
+        planner = load_planner(checkpoint, **kwargs)
+    except (DataError, ManifestError, ModelLoadError) as exc:
+        _fail(str(exc))
+    planner.warmup()
+    report = run_evaluation(planner, examples, checkpoint=str(checkpoint), data=[str(d) for d in data], mode=mode,
+                            max_new_tokens=max_new_tokens, per_example=per_example, progress=progress)
+    typer.echo(report.to_json())
+
+
+@app.command()
+def probe(
+    checkpoint: Annotated[Path, typer.Option(help="A model checkpoint folder with a projection head f_phi.")],
+    data: Annotated[List[Path], typer.Option(help="Dataset folder whose traces carry visual thoughts (repeatable).")],
+    limit: Annotated[Optional[int], typer.Option(help="Examples to probe, spread evenly over the data.")] = None,
+    pool: Annotated[int, typer.Option(help="Candidates per retrieval: its own Z_gt and pool - 1 others.")] = 32,
+    torch_threads: Annotated[Optional[int], typer.Option(help="CPU threads of torch.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Alignment probe: f_phi(H) against its own Z_gt, the dataset-mean baseline and retrieval (one JSON object)."""
+    from .data import DataError
+    from .evaluate import load_dataset_examples, select
+    from .probe import probe as run_probe
+
+    from planner.manifest import ManifestError
+    from planner.modeling import ModelLoadError
+    from planner.registry import load_planner
+
+    if limit is not None and limit < 1:
+        _fail(f"--limit must be >= 1, got {limit}")
+    if pool < 2:
+        _fail(f"--pool must be >= 2, got {pool}")
+    if not _is_model(checkpoint):
+        _fail(f"{checkpoint}: not a model checkpoint (planner.json with kind 'model')")
+    if torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(torch_threads)
+    try:
+        examples = select(load_dataset_examples(data), limit)
+        planner = load_planner(checkpoint)
+        report = run_probe(planner, examples, checkpoint=str(checkpoint), pool=pool, progress=progress)
+    except (DataError, ManifestError, ModelLoadError, ValueError, RuntimeError) as exc:
+        _fail(str(exc))
+    typer.echo(report.to_json())
+
+
+def _is_model(checkpoint: Path) -> bool:
+    from planner.manifest import Manifest, ManifestError
+
+    try:
+        return Manifest.load(checkpoint).kind == "model"
+    except ManifestError:
+        return False
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:

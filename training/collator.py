@@ -74,6 +74,7 @@ class Collator:
         *,
         k: int,
         prompt_style: str,
+        prompt_template: str = "seed",
         visual_target: Optional[Callable[[object], torch.Tensor]] = None,  # path -> Z_gt [K, d_E]
     ):
         self.processor = processor
@@ -81,6 +82,7 @@ class Collator:
         self.vt = vt_ids
         self.k = k
         self.prompt_style = prompt_style
+        self.prompt_template = prompt_template
         self.visual_target = visual_target
         self.end_id = self.tokenizer.convert_tokens_to_ids(END_OF_TURN)
         if self.end_id is None or self.tokenizer.convert_ids_to_tokens(self.end_id) != END_OF_TURN:
@@ -97,6 +99,7 @@ class Collator:
             objects=record.objects,
             constraints=record.constraints,
             n_arms=record.n_arms,
+            template=self.prompt_template,  # type: ignore[arg-type]
         )
         return self.processor.apply_chat_template(
             prompt_messages(load_image(example.image_path), prompt),

@@ -95,6 +95,9 @@ class TrainConfig(_Section):
     out: str = "runs/apivot"
     data: Optional[list[str]] = None  # dataset folders of every stage without its own `data`
     prompt_style: Literal["apivot", "text"] = "apivot"
+    prompt_template: Literal["seed", "compact"] = "seed"  # the instructions' wording (planner.prompts)
+    # What later tokens read at a thought's pads (planner.decoding): "none" or "projected" (Z = f_phi(H) fed back).
+    latent_feedback: Literal["none", "projected"] = "none"
     num_latent_tokens: int = Field(16, ge=1, le=256)  # K; must be a perfect square (Z_gt is pooled to sqrt K x sqrt K)
     seed: int = 0
     # true: train every language-model weight (embeddings and lm_head included, never the vision tower) and save a

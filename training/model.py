@@ -264,50 +264,148 @@ def token_losses(hidden: torch.Tensor, lm_head: nn.Module, batch: dict) -> tuple
     return mean_or_zero(ce[trace], logits), mean_or_zero(ce[plan], logits)
 
 
-def visual_alignment_loss(
-    hidden: torch.Tensor, input_ids: torch.Tensor, pad_id: int, k: int, f_phi: nn.Module, z_gt: Optional[torch.Tensor]
-) -> torch.Tensor:
-    """L_vis = mean over thoughts and their K tokens of 1 - cos(f_phi(H), Z_gt), in fp32.
+def pad_states(hidden: torch.Tensor, input_ids: torch.Tensor, pad_id: int, k: int) -> torch.Tensor:
+    """H of every thought in the batch: the last-layer (post-norm) hidden states AT the pads, unshifted, as the
+    runtime reads the latent state; [N, K, d], row-major over (batch, position)."""
+    return hidden[input_ids == pad_id].view(-1, k, hidden.shape[-1])
 
-    H is the last-layer (post-norm) hidden state AT each pad, unshifted, as the runtime reads the latent state.
-    """
-    pads = input_ids == pad_id  # [B, L]
-    if not bool(pads.any()):
+
+def visual_alignment_loss(latent_state: torch.Tensor, f_phi: nn.Module, z_gt: Optional[torch.Tensor]) -> torch.Tensor:
+    """L_vis = mean over thoughts and their K tokens of 1 - cos(f_phi(H), Z_gt), in fp32. H: [N, K, d]."""
+    if latent_state.shape[0] == 0:
         # A batch without thoughts (Stage 3) still touches f_phi, so that every process of a multi-GPU run reduces
         # the same parameters.
         return sum(p.sum() for p in f_phi.parameters()) * 0.0
-    latent_state = hidden[pads].float().view(-1, k, hidden.shape[-1])  # H: [N, K, d]
-    z = f_phi(latent_state)  # [N, K, d_E]
+    z = f_phi(latent_state.float())  # [N, K, d_E]
     if z_gt is None or z_gt.shape != z.shape:
         raise ValueError(f"visual targets of shape {None if z_gt is None else tuple(z_gt.shape)} for thoughts {tuple(z.shape)}")
     return (1.0 - F.cosine_similarity(z, z_gt.float(), dim=-1)).mean()
 
 
-class CurriculumModel(nn.Module):
-    """The model and f_phi as one module (one DDP wrapper), whose forward returns the three loss components."""
+def thought_starts(input_ids: torch.Tensor, pad_id: int, k: int) -> list[int]:
+    """Positions of the first pad of each visual thought in one sequence [L], in order."""
+    pads = (input_ids == pad_id).nonzero().flatten().tolist()
+    return pads[::k]
 
-    def __init__(self, qwen: nn.Module, f_phi: nn.Module, vt_ids: VisualThoughtTokenIds, k: int):
+
+def projected_forward(qwen: nn.Module, f_phi: nn.Module, example: dict, pad_id: int, k: int):
+    """One sequence through the model as the runtime decodes it with ``latent_feedback = "projected"``.
+
+    Each thought's pads first enter as the pad embedding, giving H; then the span is computed again with
+    Z = f_phi(H) at its pads, and everything after it attends to that. Done exactly, as the runtime does: segment j
+    runs from thought j-1's pads (now carrying Z_{j-1}) through thought j's end (its pads still the pad embedding),
+    over the KV cache of what came before; the cache is then cut back to thought j's first pad. Cost: the sequence
+    once plus (K + 1) tokens per thought, in N + 1 forwards.
+
+    ``example``: one unpadded sequence's batch entries (input_ids [1, L], mm_token_type_ids, pixel_values,
+    image_grid_thw). Returns the final-pass hidden states [1, L, d] (what the cross-entropy reads) and H [N, K, d]
+    (what the alignment reads).
+    """
+    from transformers import DynamicCache
+
+    input_ids = example["input_ids"]  # [1, L]
+    length = input_ids.shape[1]
+    position_ids, _ = qwen.model.get_rope_index(input_ids, example["mm_token_type_ids"], example["image_grid_thw"])
+    starts = thought_starts(input_ids[0], pad_id, k)  # s_j
+    cache = DynamicCache(config=qwen.config.text_config)
+    embed = qwen.get_input_embeddings()
+    pieces, latent_states = [], []
+    z_prev: Optional[torch.Tensor] = None  # Z of the thought whose pads open the current segment
+    begin = 0
+    for j, end in enumerate([s + k + 1 for s in starts] + [length]):  # a segment ends after thought j's vt_end
+        if j == 0:
+            out = qwen.model(
+                input_ids=input_ids[:, :end], pixel_values=example["pixel_values"],
+                image_grid_thw=example["image_grid_thw"], mm_token_type_ids=example["mm_token_type_ids"][:, :end],
+                position_ids=position_ids[:, :, :end], cache=cache, use_cache=True,
+            )
+        else:
+            embeds = embed(input_ids[:, begin:end])  # [1, n, d]
+            embeds = torch.cat([z_prev.to(embeds.dtype).unsqueeze(0), embeds[:, k:]], dim=1)  # Z_{j-1} at its pads
+            out = qwen.model.language_model(
+                inputs_embeds=embeds, position_ids=position_ids[:, :, begin:end], cache=cache, use_cache=True
+            )
+        hidden = out.last_hidden_state  # [1, end - begin, d]
+        if j == len(starts):
+            pieces.append(hidden)
+            break
+        s = starts[j]
+        latent_states.append(hidden[0, s - begin : s - begin + k])  # H_j: [K, d]
+        z_prev = f_phi(latent_states[-1].float())  # Z_j: [K, d_E]
+        pieces.append(hidden[:, : s - begin])  # up to thought j's pads: final; its pads are recomputed with Z_j
+        cache.crop(-(end - s))  # forget thought j's pads and end: they are fed again with Z_j
+        begin = s
+    final = torch.cat(pieces, dim=1)  # [1, L, d]
+    if final.shape[1] != length:
+        raise RuntimeError(f"projected forward produced {final.shape[1]} positions for a sequence of {length}")
+    h = torch.stack(latent_states) if latent_states else final.new_zeros(0, k, final.shape[-1])
+    return final, h
+
+
+def split_batch(batch: dict) -> list[dict]:
+    """A right-padded batch as its B unpadded one-sequence batches (the model's inputs only)."""
+    patches = batch["image_grid_thw"].prod(dim=-1).tolist()  # image patches of each example, in order
+    offsets = [0]
+    for n in patches:
+        offsets.append(offsets[-1] + int(n))
+    out = []
+    for b, length in enumerate(batch["attention_mask"].sum(dim=1).tolist()):
+        out.append({
+            "input_ids": batch["input_ids"][b : b + 1, :length],
+            "mm_token_type_ids": batch["mm_token_type_ids"][b : b + 1, :length],
+            "pixel_values": batch["pixel_values"][offsets[b] : offsets[b + 1]],
+            "image_grid_thw": batch["image_grid_thw"][b : b + 1],
+        })
+    return out
+
+
+class CurriculumModel(nn.Module):
+    """The model and f_phi as one module (one DDP wrapper), whose forward returns the three loss components.
+
+    ``latent_feedback``: "none" — one teacher-forced forward, the pads enter as the pad embedding; "projected" —
+    later tokens read the pads recomputed from Z = f_phi(H), exactly as the runtime decodes (``projected_forward``),
+    one sequence at a time. Stage 1 (``inject``) is the same for both: Z_gt at the pads, one forward.
+    """
+
+    def __init__(self, qwen: nn.Module, f_phi: nn.Module, vt_ids: VisualThoughtTokenIds, k: int,
+                 latent_feedback: str = "none"):
         super().__init__()
         self.qwen = qwen
         self.f_phi = f_phi
         self.vt = vt_ids
         self.k = k
+        self.latent_feedback = latent_feedback
 
     def forward(self, batch: dict, *, inject: bool, align: bool) -> dict[str, torch.Tensor]:
         z_gt = batch.get("visual_targets")  # [N, K, d_E] or absent
-        injection = nullcontext()
-        if inject and bool((batch["input_ids"] == self.vt.pad).any()):
-            if z_gt is None:
-                raise ValueError("Stage 1 injection needs visual targets for the batch's thoughts")
-            injection = inject_visual_targets(self.qwen, self.vt.pad, z_gt)
-        with injection:
-            hidden = self.qwen.model(**model_inputs(batch), use_cache=False).last_hidden_state  # [B, L, d]
+        has_thoughts = bool((batch["input_ids"] == self.vt.pad).any())
+        if self.latent_feedback == "projected" and not inject and has_thoughts:
+            hidden, latent_state = self._projected(batch)
+        else:
+            injection = nullcontext()
+            if inject and has_thoughts:
+                if z_gt is None:
+                    raise ValueError("Stage 1 injection needs visual targets for the batch's thoughts")
+                injection = inject_visual_targets(self.qwen, self.vt.pad, z_gt)
+            with injection:
+                hidden = self.qwen.model(**model_inputs(batch), use_cache=False).last_hidden_state  # [B, L, d]
+            latent_state = pad_states(hidden, batch["input_ids"], self.vt.pad, self.k)
         ce_trace, ce_plan = token_losses(hidden, self.qwen.lm_head, batch)
         if align:
-            l_vis = visual_alignment_loss(hidden, batch["input_ids"], self.vt.pad, self.k, self.f_phi, z_gt)
+            l_vis = visual_alignment_loss(latent_state, self.f_phi, z_gt)
         else:
             l_vis = torch.zeros((), device=hidden.device)
         return {"ce_plan": ce_plan, "ce_trace": ce_trace, "l_vis": l_vis}
+
+    def _projected(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Final hidden states [B, L, d] (zeros past each sequence's end) and H [N, K, d] in batch order."""
+        rows, states = [], []
+        length = batch["input_ids"].shape[1]
+        for example in split_batch(batch):
+            hidden, latent_state = projected_forward(self.qwen, self.f_phi, example, self.vt.pad, self.k)
+            rows.append(F.pad(hidden, (0, 0, 0, length - hidden.shape[1])))
+            states.append(latent_state)
+        return torch.cat(rows), torch.cat(states)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -361,6 +459,9 @@ def save_stage_result(
         projection_head=F_PHI_FILE,
         num_latent_tokens=config.num_latent_tokens,
         prompt_style=config.prompt_style,
+        prompt_template=config.prompt_template,
+        latent_feedback=config.latent_feedback,
+        visual_target_size=config.visual_target_size,
         notes=notes,
     ).save(tmp)
     if folder.exists():

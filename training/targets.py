@@ -1,10 +1,6 @@
-"""Visual targets Z_gt (seed §3.2, "Visual alignment"): each future image through the model's own frozen vision
-encoder, average-pooled to K features.
-
-E is the vision tower up to its patch merger, i.e. ``get_image_features(...).pooler_output``: one row per merged
-2 x 2 patch block, already in the language model's width (d_E = d for Qwen3-VL), which is what Stage 1 injects in
-place of the pads. DeepStack features are not part of a thought. Pooling is 2-D over the merged grid (rows in raster
-order) to a fixed sqrt(K) x sqrt(K) grid, so target k always covers the same region of the image.
+"""Visual targets Z_gt (seed §3.2, "Visual alignment") of a training run: each future image through the model's own
+frozen vision encoder, average-pooled to K features (``planner.latent.encode_visual_targets``, which the runtime's
+oracle mode uses too, so training targets and oracle latents are the same function).
 
 The targets of a dataset are computed once and kept in one safetensors file per encoder identity (a digest of the
 vision tower's weights and config, the image processor's settings, K and the resize), keyed by each image's real path,
@@ -17,16 +13,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 from pathlib import Path
 from typing import Iterable, Optional
 
 import torch
-import torch.nn.functional as F
-from PIL import Image
 from safetensors import safe_open
 from safetensors.torch import save_file
+
+from planner.latent import encode_visual_targets
 
 from .collator import load_image
 
@@ -54,37 +49,14 @@ def encoder_fingerprint(model, processor, k: int, size: Optional[int]) -> str:
     return digest.hexdigest()[:20]
 
 
-def pool_to_grid(features: torch.Tensor, grid_hw: tuple[int, int], k: int) -> torch.Tensor:
-    """[h*w, d_E] merged-patch features in raster order -> [K, d_E] by adaptive average pooling to sqrt K x sqrt K."""
-    h, w = grid_hw
-    side = math.isqrt(k)
-    grid = features.float().T.reshape(1, -1, h, w)  # [1, d_E, h, w]
-    pooled = F.adaptive_avg_pool2d(grid, (side, side))  # [1, d_E, side, side]
-    return pooled.flatten(2)[0].T.contiguous()  # [K, d_E], row-major over the grid
-
-
 @torch.no_grad()
 def encode_images(model, processor, paths: list[Path], *, k: int, size: Optional[int], batch_size: int = 8):
-    """Z_gt of each image: [n, K, d_E] float32 (the tower runs in the model's dtype, in eval mode)."""
-    vision = model.model.visual
-    merge = vision.spatial_merge_size
-    device, dtype = next(vision.parameters()).device, next(vision.parameters()).dtype
-    was_training = vision.training
-    vision.eval()
+    """Z_gt of each image file: [n, K, d_E] float32 (``planner.latent.encode_visual_targets`` on the decoded images)."""
     out = []
     for start in range(0, len(paths), batch_size):
         images = [load_image(p) for p in paths[start : start + batch_size]]
-        if size is not None:
-            images = [im.resize((size, size), Image.Resampling.BICUBIC) for im in images]
-        pixels = processor.image_processor(images=images, return_tensors="pt")
-        grid = pixels["image_grid_thw"].to(device)  # [n, 3]: (t, h, w) in patches
-        features = model.model.get_image_features(pixels["pixel_values"].to(device, dtype), grid).pooler_output
-        for feats, (t, h, w) in zip(features, grid.tolist()):
-            if t != 1:
-                raise ValueError(f"an image encoded to {t} temporal patches; expected 1")
-            out.append(pool_to_grid(feats, (h // merge, w // merge), k).cpu())
-    vision.train(was_training)
-    return torch.stack(out) if out else torch.empty(0, k, model.config.vision_config.out_hidden_size)
+        out.append(encode_visual_targets(model, processor, images, k=k, size=size))
+    return torch.cat(out) if out else torch.empty(0, k, model.config.vision_config.out_hidden_size)
 
 
 class VisualTargets:

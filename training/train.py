@@ -196,6 +196,7 @@ def train_stage(
     if stage.needs_visual_targets:
         visual_targets = _visual_targets(config, trainee, examples, accelerator)
     collator = Collator(trainee.processor, trainee.vt_ids, k=k, prompt_style=config.prompt_style,
+                        prompt_template=config.prompt_template,
                         visual_target=visual_targets)
 
     # ---- what trains, how fast, for how long ---------------------------------------------------------------------
@@ -228,7 +229,7 @@ def train_stage(
         metrics.rewind(stage.name, step)
 
     # ---- the loop ------------------------------------------------------------------------------------------------
-    module = accelerator.prepare(CurriculumModel(trainee.qwen, trainee.f_phi, trainee.vt_ids, k))
+    module = accelerator.prepare(CurriculumModel(trainee.qwen, trainee.f_phi, trainee.vt_ids, k, config.latent_feedback))
     module.train()
     schedule = micro_batch_schedule(
         len(examples), batch_size=optim.batch_size, world=world, rank=accelerator.process_index,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationInfo, field_validator
 
 SCHEMA_VERSION = "1"
 
@@ -26,7 +26,8 @@ PRIMITIVE_SIGNATURES: dict[str, str] = {
 # Object names are `<category>_<id>` (the prompts say so); letters, digits and underscores.
 ObjectName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z][A-Za-z0-9_]*$", min_length=1, max_length=64)]
 Op = Literal["open", "pick", "place"]
-Mode = Literal["adaptive", "always", "never"]
+Mode = Literal["adaptive", "always", "never", "oracle"]
+MAX_ORACLE_IMAGES = 32
 Coordinate = Annotated[float, Field(ge=0, le=1000)]
 
 
@@ -69,6 +70,24 @@ class PlanRequest(_Request):
     episode_id: Optional[str] = Field(None, min_length=1, max_length=128)
     step: Optional[int] = Field(None, ge=0, le=1_000_000)
     return_latents: bool = False
+    oracle_images: Optional[list[Annotated[str, StringConstraints(min_length=1)]]] = Field(
+        None,
+        min_length=1,
+        max_length=MAX_ORACLE_IMAGES,
+        validate_default=True,
+        description="Mode oracle only: base64 PNG/JPEG future images; the i-th visual thought's pads take the "
+        "planner's own encoding of the i-th (a privileged, ground-truth visual thought).",
+    )
+
+    @field_validator("oracle_images")
+    @classmethod
+    def _oracle_images_with_oracle_mode(cls, images: Optional[list[str]], info: ValidationInfo) -> Optional[list[str]]:
+        mode = info.data.get("mode")
+        if mode == "oracle" and not images:
+            raise ValueError("mode 'oracle' needs at least one future image")
+        if mode != "oracle" and images:
+            raise ValueError("only mode 'oracle' takes future images")
+        return images
 
     @field_validator("objects")
     @classmethod
@@ -125,6 +144,7 @@ class Usage(_Response):
     reasoning_tokens: int = 0  # everything generated up to and including </think> (visual-thought tokens included)
     visual_thought_tokens: int = 0  # (K + 2) per visual thought
     visual_thoughts: int = 0
+    oracle_visual_thoughts: int = 0  # mode oracle: thoughts whose pads took a ground-truth latent (the rest generated)
     answer_tokens: int = 0
     completion_tokens: int = 0  # reasoning_tokens + answer_tokens
 
@@ -176,6 +196,7 @@ class PlannerInfo(_Response):
     adapter: Optional[str] = None
     num_latent_tokens: Optional[int] = None
     prompt_style: Optional[str] = None
+    prompt_template: Optional[str] = None  # "seed" (the seed's wording) or "compact"
     hash: str
 
 

@@ -192,7 +192,8 @@ class FastDownwardPlanner(Planner):
         )
         self.solve(request, parse_goal(request.goal), deadline=None)
 
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
+    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None,
+             oracle_images: Optional[list[Image.Image]] = None) -> PlanResult:
         check_deadline(deadline)
         started = time.perf_counter()
         goal = parse_goal(request.goal)  # GoalParseError: the server answers 422 naming the problem

@@ -52,7 +52,8 @@ class RandomPlanner(Planner):
     def info(self) -> PlannerInfo:
         return self._info
 
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
+    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None,
+             oracle_images: Optional[list[Image.Image]] = None) -> PlanResult:
         check_deadline(deadline)
         started = time.perf_counter()
         seed = request.seed if request.seed is not None else request_seed(request)
