@@ -193,8 +193,9 @@ def test_variants_are_written_from_the_same_simulation(dataset, tmp_path):
     fixed = write_variant(dataset, tmp_path / "fixed", VariantConfig(modality=ModalityPolicy("adaptive", threshold=0.0)))
     assert always["visual_thought_share"] == 1.0 and text["visual_thought_share"] == 0.0
     assert 0.0 < rand["visual_thought_share"] < 1.0 and rand["modality"]["p"] == 0.5
-    symbolic = always["counts"]["steps_by_constraint_type"]["symbolic_precondition"]
-    assert fixed["visual_thought_share"] == pytest.approx(1 - symbolic / fixed["n_steps"], abs=1e-4)
+    by_type = always["counts"]["steps_by_constraint_type"]
+    text_only = by_type.get("symbolic_precondition", 0) + by_type.get("unconstrained", 0)
+    assert fixed["visual_thought_share"] == pytest.approx(1 - text_only / fixed["n_steps"], abs=1e-4)
     assert (tmp_path / "always" / IMAGES).is_symlink()
     source = examples_of(dataset)
     for folder, style in (("always", "apivot"), ("text", "text"), ("random", "apivot")):

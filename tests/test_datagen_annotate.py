@@ -101,7 +101,8 @@ def test_strategies_label_the_same_steps_differently():
     assert assign(ModalityPolicy("always"), "e", types, tight, None) == [True] * 4
     assert assign(ModalityPolicy("text"), "e", types, tight, None) == [False] * 4
     assert assign(ModalityPolicy("adaptive"), "e", types, tight, 0.5) == [False, True, False, True]
-    assert assign(ModalityPolicy("adaptive"), "e", types, tight, 0.0) == [False, True, True, True]
+    # Unconstrained steps stay text at any threshold: their trace says nothing needs checking.
+    assert assign(ModalityPolicy("adaptive"), "e", types, tight, 0.0) == [False, True, False, True]
     draws = [assign(ModalityPolicy("random", p=0.5, seed=3), f"e{i}", types, tight, None) for i in range(200)]
     share = sum(map(sum, draws)) / 800
     assert 0.42 < share < 0.58

@@ -2,8 +2,9 @@
 
 Four strategies over the same annotated steps (seed §3.3 and appendix B.5):
 - ``always``: every step (training stages 1 and 2);
-- ``adaptive``: geometric steps whose tightness reaches a threshold; symbolic steps stay text. The threshold is either
-  given or searched so that a target share of all steps gets a visual thought (0.75 in the seed, also 0.5, 0.25);
+- ``adaptive``: geometric steps whose tightness reaches a threshold; symbolic and unconstrained steps stay text (their
+  text says no placement needs checking). The threshold is either given or searched so that a target share of all
+  steps gets a visual thought (0.75 in the seed, also 0.5, 0.25), capped at the share of constrained steps;
 - ``random``: each step independently with probability p (the seed's random baseline);
 - ``text``: none, written in the text-only prompt's format.
 """
@@ -42,8 +43,9 @@ class ModalityPolicy:
 
 
 def eligible(constraint_type: ConstraintType) -> bool:
-    """Symbolic steps are always text under the adaptive strategy; every placement may get a visual thought."""
-    return constraint_type != "symbolic_precondition"
+    """Under the adaptive strategy symbolic and unconstrained steps are always text; a placement whose trace names a
+    geometric constraint may get a visual thought."""
+    return constraint_type not in ("symbolic_precondition", "unconstrained")
 
 
 def threshold_for_share(eligible_tightness: Sequence[float], n_steps: int, share: float) -> float:

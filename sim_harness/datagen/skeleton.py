@@ -25,10 +25,13 @@ Purpose = Literal["advance_task", "satisfy_precondition", "clear_obstacle"]
 SubgoalKind = Literal["open", "place"]
 Placement = Literal["goal_placement", "obstacle_clearing", "repositioning"]
 
-# A placement whose every tightness ratio stays below this is typed `unconstrained`: the object takes less than a
-# quarter of the free area it lands in and leaves room for four times the goal footprint still to come. It only sets
-# the constraint-type label; which steps get a visual thought is decided by the modality threshold.
-UNCONSTRAINED_BELOW = 0.25
+# A placement whose every tightness ratio stays below this is typed `unconstrained`: the object takes less than an
+# eighth of the free area it lands in and leaves room for eight times the goal footprint still to come. The adaptive
+# modality gives exactly the steps above it a visual thought (modality.eligible), so a step whose text says it is
+# unconstrained never carries one and every geometric step that names a constraint does: the words and the label
+# agree. At 1/8 the share of steps with a visual thought is the seed's 0.75 on containment/train and sorting/train
+# (0.747 and 0.744 on 2,000 examples each); at the former cut, 0.25, 67 % of steps described as unconstrained carried one.
+UNCONSTRAINED_BELOW = 0.125
 
 PURPOSE_OF: dict[str, Purpose] = {
     "open": "satisfy_precondition",
