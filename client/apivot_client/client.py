@@ -51,9 +51,12 @@ def encode_image(image: Any) -> str:
 
 
 def build_request(image: Any, goal: str, objects: ObjectsArg, **options: Any) -> PlanRequest:
-    """A validated PlanRequest; ``objects`` may be ``{name: (x, y)}`` or a list of SceneObject / dicts."""
+    """A validated PlanRequest; ``objects`` may be ``{name: (x, y)}`` or a list of SceneObject / dicts;
+    ``oracle_images`` (mode "oracle") may be arrays, PIL images or PNG/JPEG bytes, as ``image``."""
     if isinstance(objects, Mapping):
         objects = [{"name": name, "point": tuple(point)} for name, point in objects.items()]
+    if options.get("oracle_images") is not None:
+        options["oracle_images"] = [encode_image(im) for im in options["oracle_images"]]
     return PlanRequest(goal=goal, image=encode_image(image), objects=list(objects), **options)
 
 

@@ -82,7 +82,8 @@ def eval_command(
     endpoint: Annotated[Optional[str], typer.Option(help="Base URL of a /plan server: http://127.0.0.1:8000")] = None,
     planner: Annotated[Optional[str], typer.Option(help="Hosted planner name; default: the server's.")] = None,
     api_key: Annotated[Optional[str], typer.Option(envvar="APIVOT_API_KEY", help="Bearer key of the server.")] = None,
-    mode: Annotated[str, typer.Option(help="Visual-thought mode: adaptive | always | never.")] = DEFAULTS.mode,
+    mode: Annotated[str, typer.Option(help="Visual-thought mode: adaptive | always | never | oracle (privileged: each call "
+                                           "carries the expert's future images).")] = DEFAULTS.mode,
     harness_planner: Annotated[str, typer.Option(
         help="Harness-side planner: 'endpoint' (a /plan server), 'expert', or a registered baseline.")] = "endpoint",
     option: Annotated[List[str], typer.Option(help="KEY=VALUE setting for a harness-side planner; repeatable.")] = [],
@@ -102,8 +103,8 @@ def eval_command(
     progress: ProgressOpt = True,
 ) -> None:
     """Closed-loop evaluation of a planner on a suite (receding horizon: execute the first action, re-observe)."""
-    if mode not in ("adaptive", "always", "never"):
-        raise typer.BadParameter(f"must be adaptive, always or never, not {mode!r}", param_hint="--mode")
+    if mode not in ("adaptive", "always", "never", "oracle"):
+        raise typer.BadParameter(f"must be adaptive, always, never or oracle, not {mode!r}", param_hint="--mode")
     if harness_planner not in planner_kinds():
         raise typer.BadParameter(
             f"unknown harness-side planner {harness_planner!r}; known: {', '.join(planner_kinds())}",

@@ -38,7 +38,7 @@ class PlannerConfig:
     endpoint: Optional[str] = None
     planner: Optional[str] = None  # the hosted planner's name on the endpoint; None: the server's default
     api_key: Optional[str] = None
-    mode: str = "adaptive"  # visual-thought mode: adaptive | always | never
+    mode: str = "adaptive"  # visual-thought mode: adaptive | always | never | oracle (privileged: future images)
     max_new_tokens: int = 1024
     temperature: float = 0.0
     request_timeout_s: float = 300.0
@@ -221,6 +221,28 @@ class ExpertEpisodePlanner(EpisodePlanner):
 # Any /plan endpoint, through the client
 
 
+def oracle_images(env: "KitchenEnv") -> list:
+    """Mode oracle's privileged input: the scene after each subgoal of the expert's plan from the current state
+    (as training's future images: the reference plan with widened places, one image per open or pick-place), RGB
+    arrays; the env is left as it was. Empty when the expert has no plan from here (the planner then generates)."""
+    from sim_harness.datagen.clearance import widened_plan
+    from sim_harness.datagen.skeleton import pair_subgoal_actions
+    from sim_harness.expert import ExpertPlanner, NoPlanFound
+
+    try:
+        plan = widened_plan(env, ExpertPlanner())
+    except (NoPlanFound, RuntimeError):
+        return []
+    ends = {group[-1] for group in pair_subgoal_actions(plan)}
+    images = []
+    with env.snapshot():
+        for i, action in enumerate(plan):
+            env.step(action)
+            if i in ends:
+                images.append(env.observe().rgb)
+    return images
+
+
 @register_planner("endpoint")
 class EndpointPlanner(EpisodePlanner):
     """A planner hosted behind POST /plan (ours, or any server speaking the contract).
@@ -259,12 +281,17 @@ class EndpointPlanner(EpisodePlanner):
         return cls(config)
 
     def describe(self) -> dict[str, Any]:
-        return {
+        described = {
             "endpoint": self.config.endpoint,
             "planner": self.info.name,
             "planners": self._planners.model_dump(mode="json"),
             "version": self._version,
         }
+        if self.config.mode == "oracle":
+            # Every call carries rendered future states of the expert's plan: simulator knowledge.
+            described["privileged"] = True
+            described["oracle"] = "future images of the expert's plan from the current state, one per subgoal"
+        return described
 
     def label(self) -> str:
         # The visual-thought mode only means something for model planners.
@@ -292,6 +319,7 @@ class EndpointPlanner(EpisodePlanner):
                 request_id=request_id,
                 episode_id=episode.episode_id,
                 step=step,
+                oracle_images=oracle_images(episode.env) if self.config.mode == "oracle" else None,
             )
         except ValueError as exc:  # the observation does not make a valid request (no visible object, say)
             error = f"observation is not a valid request: {exc}"

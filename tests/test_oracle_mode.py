@@ -1,0 +1,73 @@
+"""Mode oracle over real HTTP: the request contract (422s naming the field), a model planner answering it, and the
+harness's --mode oracle sending the expert's future images at every call, marked privileged."""
+
+from __future__ import annotations
+
+import httpx
+import pytest
+
+from apivot_client import build_request
+from apivot_client.models import PlanResponse
+from sim_harness.evaluation.loop import EpisodeLimits
+from sim_harness.evaluation.planners import PlannerConfig
+from sim_harness.evaluation.runlog import read_manifest, read_steps
+from sim_harness.evaluation.runner import EvalConfig, run_eval
+
+from test_server_common import RANDOM_CHECKPOINT, plan_body, png_b64, serve
+
+SHORT = {"max_new_tokens": 24}
+
+
+@pytest.fixture(scope="module")
+def server(tiny_checkpoint):
+    with serve(tiny_checkpoint, f"floor={RANDOM_CHECKPOINT}") as server:
+        yield server
+
+
+@pytest.mark.parametrize("fields, field", [
+    ({"mode": "oracle"}, "oracle_images"),  # oracle mode without images
+    ({"mode": "always", "oracle_images": [png_b64()]}, "oracle_images"),  # images without oracle mode
+    ({"mode": "oracle", "oracle_images": []}, "oracle_images"),
+    ({"mode": "oracle", "oracle_images": ["not base64!"]}, "oracle_images.0"),
+    ({"mode": "oracle", "oracle_images": [png_b64(), "aGVsbG8="]}, "oracle_images.1"),  # not an image
+    ({"mode": "oracle", "oracle_images": [png_b64()], "planner": "floor"}, "mode"),  # a planner without thoughts
+])
+def test_bad_oracle_requests_name_the_field(server, fields, field):
+    response = httpx.post(server.url + "/plan", json=plan_body(**SHORT, **fields), timeout=60)
+    assert response.status_code in (400, 422), response.text
+    error = response.json()["error"]
+    assert error["field"] == field, error
+
+
+def test_a_model_planner_answers_mode_oracle(server):
+    response = httpx.post(server.url + "/plan", json=plan_body(**SHORT, mode="oracle", oracle_images=[png_b64()]),
+                          timeout=60)
+    assert response.status_code == 200, response.text
+    plan = PlanResponse.model_validate(response.json())
+    assert plan.mode == "oracle"
+    assert plan.usage.oracle_visual_thoughts <= plan.usage.visual_thoughts <= 1
+
+
+def test_the_client_encodes_oracle_images_from_arrays_pil_and_bytes():
+    import numpy as np
+    from PIL import Image
+
+    from test_server_common import png_bytes
+
+    request = build_request(np.zeros((8, 8, 3), np.uint8), "g", {"bowl_1": (1, 2)}, mode="oracle",
+                            oracle_images=[np.zeros((8, 8, 3), np.uint8), Image.new("RGB", (4, 4)), png_bytes()])
+    assert len(request.oracle_images) == 3 and all(isinstance(im, str) and im for im in request.oracle_images)
+
+
+def test_harness_mode_oracle_sends_the_experts_future_images(server, tmp_path):
+    out = tmp_path / "oracle"
+    run_eval(EvalConfig(
+        suite="containment/id", episodes=1, out=out, workers=1, progress=False,
+        planner=PlannerConfig(endpoint=server.url, mode="oracle", max_new_tokens=32, ready_timeout_s=120),
+        limits=EpisodeLimits(max_steps=2),
+    ))
+    manifest = read_manifest(out)
+    assert manifest.label.endswith("(oracle)")
+    assert manifest.planner_info["privileged"] is True
+    steps = read_steps(out)
+    assert steps and all(s.response_id is not None for s in steps)  # every call was answered: images were sent
