@@ -11,7 +11,8 @@
    counted). All run on a worker thread, as in the server.
 2. One visual thought (``<|vt_start|>`` + K pads + ``<|vt_end|>`` as one chunk) vs one decode step, both one
    forward through the same warm KV cache, alternated so the context length is the same; best of 60 each; for
-   each step kind.
+   each step kind. And one visual thought with projected latent feedback (the chunk, Z = f_phi(H), the chunk
+   again with Z at its pads: what a ``latent_feedback = "projected"`` checkpoint pays) vs the same decode step.
 3. The share of a ``POST /plan`` call spent outside the model (HTTP, JSON, base64 + PNG decode, prompt building,
    chat template, tokenisation, image preprocessing, parsing): a real server on a free loopback port, a 448 x 448
    PNG observation (the harness's frame size), a plan of ~300 new tokens.
@@ -131,9 +132,10 @@ def visual_thought_cost(decoder: Decoder, batch, repeats: int = 60) -> dict:
     vt = decoder.bundle.visual_thought_ids
     span = vt.span(decoder.k)
     text_token = decoder.tokenizer(" the", add_special_tokens=False)["input_ids"][:1]
-    step_s, chunk_s = [], []
+    feedback = decoder.bundle.f_phi is not None
+    step_s, chunk_s, feedback_s = [], [], []
     with torch.inference_mode():
-        seq = CachedSequence(decoder, batch, capacity=repeats * (len(span) + 1) + 16)
+        seq = CachedSequence(decoder, batch, capacity=repeats * (2 * len(span) + 1) + 16)
         for _ in range(4):
             seq.feed(text_token)
         for _ in range(repeats):
@@ -144,9 +146,17 @@ def visual_thought_cost(decoder: Decoder, batch, repeats: int = 60) -> dict:
             hidden = seq.feed(span)
             _ = hidden[1 : 1 + decoder.k].float().cpu()  # H, as the runtime takes it
             chunk_s.append(time.perf_counter() - started)
+            if feedback:  # the same thought as a projected-feedback checkpoint decodes it (planner.decoding)
+                started = time.perf_counter()
+                hidden = seq.feed(span)
+                latent = hidden[1 : 1 + decoder.k]
+                seq.rewind(len(span))
+                seq.feed(span, pad_inputs=decoder.project(latent))
+                _ = latent.float().cpu()
+                feedback_s.append(time.perf_counter() - started)
     # Best of N: each figure is a few milliseconds, so the minimum is the cost without other processes' noise.
     step, chunk = min(step_s), min(chunk_s)
-    return {
+    figures = {
         "decode_step_ms": ms(step),
         "visual_thought_ms": ms(chunk),
         "decode_step_median_ms": ms(statistics.median(step_s)),
@@ -154,6 +164,10 @@ def visual_thought_cost(decoder: Decoder, batch, repeats: int = 60) -> dict:
         "visual_thought_tokens": len(span),
         "visual_thought_vs_step": round(chunk / step, 3),
     }
+    if feedback:
+        figures["feedback_visual_thought_ms"] = ms(min(feedback_s))
+        figures["feedback_visual_thought_vs_step"] = round(min(feedback_s) / step, 3)
+    return figures
 
 
 def outside_model_share(checkpoint: Path, tokens: int, repeats: int, compile_decode: bool) -> dict:
@@ -227,7 +241,7 @@ def main() -> None:
     bundle = load_planner_model(args.checkpoint)
     decoders = {"eager": Decoder(bundle)}
     prompt = build_prompt(bundle.prompt_style, goal=GOAL, objects=[SceneObject(**o) for o in OBJECTS],
-                          constraints=CONSTRAINTS)
+                          constraints=CONSTRAINTS, template=bundle.prompt_template)
     batch = decoders["eager"].encode_prompt(observation(), prompt)
     figures = {
         "checkpoint": str(args.checkpoint),
@@ -260,6 +274,8 @@ def main() -> None:
               f"tokens in one forward vs {cost['decode_step_ms']} ms per decode step -> "
               f"{cost['visual_thought_vs_step']} steps")
     figures["visual_thought_vs_step"] = figures[f"visual_thought_vs_step_{headline}"]
+    if f"feedback_visual_thought_vs_step_{headline}" in figures:
+        figures["feedback_visual_thought_vs_step"] = figures[f"feedback_visual_thought_vs_step_{headline}"]
     # What the chunk buys over feeding a thought token by token (as generate() would have to):
     figures["visual_thought_vs_token_by_token"] = round(
         figures["visual_thought_vs_step"] / figures["visual_thought_tokens"], 3
@@ -268,10 +284,11 @@ def main() -> None:
     print(f"/plan of {figures['plan_tokens']} tokens ({headline} step): {figures['plan_wall_ms']} ms wall, "
           f"{figures['plan_model_ms']} ms in the model -> outside share {figures['outside_model_share']:.2%}")
     figures["targets"] = {"runtime_vs_generate": ">= 4", "visual_thought_vs_step": "<= 2",
-                          "outside_model_share": "<= 0.05"}
+                          "feedback_visual_thought_vs_step": "<= 4", "outside_model_share": "<= 0.05"}
     figures["targets_met"] = {
         "runtime_vs_generate": figures["runtime_vs_generate"] >= 4,
         "visual_thought_vs_step": figures["visual_thought_vs_step"] <= 2,
+        "feedback_visual_thought_vs_step": figures.get("feedback_visual_thought_vs_step", float("inf")) <= 4,
         "outside_model_share": figures["outside_model_share"] <= 0.05,
     }
     print(json.dumps(figures))
