@@ -51,6 +51,7 @@ def test_the_experts_own_first_action_is_correct_everywhere(examples):
     report = evaluate(planner, examples, checkpoint="expert", data=["d"], mode="adaptive", progress=False)
     assert report.examples == len(examples) >= 3
     assert (report.first_action_valid, report.op_object_accuracy, report.first_action_correct) == (1.0, 1.0, 1.0)
+    assert report.first_action_progress == 1.0
     assert report.parse_ok == 1.0 and report.failure_reasons == {}
 
 
@@ -68,7 +69,7 @@ def test_known_failures_are_scored_as_such(examples):
         right = evaluate_example(FixedAnswerPlanner(lambda r: place.record.plan), place, worlds, mode="adaptive")
     finally:
         worlds.close()
-    assert wrong.op_object_match and not wrong.valid and not wrong.correct and wrong.reason
+    assert wrong.op_object_match and not wrong.valid and not wrong.correct and not wrong.progress and wrong.reason
     assert not none.parse_ok and not none.valid and none.reason.startswith("invalid")
     # The same example and state, only the answer differs; executions are undone, so it still succeeds after them.
     assert right.correct
@@ -78,12 +79,17 @@ def test_a_valid_action_that_is_not_the_experts_subgoal_is_not_correct(examples)
     pick = next(e for e in examples if e.record.plan[0].startswith("pick("))
     held = pick.record.plan[0]
     other = next(o.name for o in pick.record.objects if o.name.startswith("bowl_") and f"({o.name})" not in held)
+    distractor = next(o.name for o in pick.record.objects if o.name.split("_")[0] in ("mug", "bottle", "jar", "can"))
     worlds = ExampleWorlds([pick])
     try:
         outcome = evaluate_example(FixedAnswerPlanner(lambda r: [f"pick({other})"]), pick, worlds, mode="adaptive")
+        detour = evaluate_example(FixedAnswerPlanner(lambda r: [f"pick({distractor})"]), pick, worlds, mode="adaptive")
     finally:
         worlds.close()
     assert outcome.valid and not outcome.op_object_match and not outcome.correct
+    # Another goal bowl first is as good as the expert's order: it makes progress; picking a distractor does not.
+    assert outcome.progress
+    assert detour.valid and not detour.progress
 
 
 def test_select_spreads_a_limit_over_the_data():

@@ -10,8 +10,11 @@ example's start).
 Figures (one JSON object; ``per_example`` rows optionally to a file):
 - ``first_action_valid``: the first action executes in the simulator (any valid action counts);
 - ``op_object_accuracy``: the first action's op, object and target are the expert's;
-- ``first_action_correct``: both, i.e. the expert's next subgoal action and it executes; the unit of closed-loop
-  success;
+- ``first_action_correct``: both, i.e. the expert's next subgoal action and it executes;
+- ``first_action_progress``: the action executes and loses nothing: from the state it leaves the expert still
+  reaches the goal in at least one action fewer than it needs from the example's state (another goal bowl picked
+  first, a different free spot: a first action of a plan as short as the expert's). The unit of closed-loop success, which does not care
+  which of several equally good actions a planner takes;
 - ``place_success``: over examples whose expert first action is a ``place``, the planner places the same object on
   the same target and the place executes (the geometric part: the (u, v) point);
 - ``parse_ok``: the response held at least one action and no invalid line;
@@ -54,6 +57,7 @@ class ExampleOutcome:
     parse_ok: bool
     valid: bool
     op_object_match: bool
+    progress: bool  # executes, and the expert still finishes from there in one action fewer (see the module doc)
     reason: Optional[str]  # why the first action failed (the simulator's words), or why there was none
     completion_tokens: int
     visual_thoughts: int
@@ -76,6 +80,7 @@ class OfflineReport:
     first_action_valid: float
     op_object_accuracy: float
     first_action_correct: float
+    first_action_progress: float
     place_success: Optional[float]
     parse_ok: float
     completion_tokens: float
@@ -83,7 +88,7 @@ class OfflineReport:
     visual_thought_rate: Optional[float]
     ms_per_call: float
     wall_s: float
-    by_op: dict = field(default_factory=dict)  # expert op -> first_action_correct, n
+    by_op: dict = field(default_factory=dict)  # expert op -> first_action_progress, first_action_correct, n
     by_family: dict = field(default_factory=dict)
     failure_reasons: dict = field(default_factory=dict)  # the commonest, counted
 
@@ -186,14 +191,16 @@ def evaluate_example(planner, example: TrainingExample, worlds: ExampleWorlds, *
     result = planner.plan(request, image)
     planner_ms = (time.perf_counter() - started) * 1e3
     predicted = result.actions[0] if result.actions else None
-    valid, reason = False, None
+    valid, progress, reason = False, False, None
     if predicted is None:
         reason = "no action" if not result.invalid_actions else f"invalid: {result.invalid_actions[0].reason}"
     else:
         env = worlds.at(example)
+        remaining = expert_plan_length(env)
         with env.snapshot():
             step = env.step(predicted)
-        valid, reason = step.ok, step.reason
+            valid, reason = step.ok, step.reason
+            progress = valid and expert_plan_length(env) <= remaining - 1
     usage = result.usage
     return ExampleOutcome(
         id=record.id,
@@ -206,6 +213,7 @@ def evaluate_example(planner, example: TrainingExample, worlds: ExampleWorlds, *
         parse_ok=bool(result.actions) and not result.invalid_actions,
         valid=valid,
         op_object_match=predicted is not None and same_subgoal_action(predicted, expert),
+        progress=progress,
         reason=None if valid else reason,
         completion_tokens=usage.completion_tokens,
         visual_thoughts=usage.visual_thoughts,
@@ -216,6 +224,16 @@ def evaluate_example(planner, example: TrainingExample, worlds: ExampleWorlds, *
     )
 
 
+def expert_plan_length(env) -> float:
+    """Actions the expert needs from the env's state (inf when it finds no plan); the env is left as it was."""
+    from sim_harness.expert import ExpertPlanner, NoPlanFound
+
+    try:
+        return len(ExpertPlanner().plan(env))
+    except NoPlanFound:
+        return float("inf")
+
+
 def _rate(outcomes: Sequence[ExampleOutcome], pick) -> float:
     return _mean([1.0 if pick(o) else 0.0 for o in outcomes])
 
@@ -224,7 +242,8 @@ def _breakdown(outcomes: Sequence[ExampleOutcome], key) -> dict:
     groups: dict[str, list[ExampleOutcome]] = defaultdict(list)
     for o in outcomes:
         groups[key(o)].append(o)
-    return {k: {"first_action_correct": round(_rate(v, lambda o: o.correct), 4), "n": len(v)}
+    return {k: {"first_action_progress": round(_rate(v, lambda o: o.progress), 4),
+                "first_action_correct": round(_rate(v, lambda o: o.correct), 4), "n": len(v)}
             for k, v in sorted(groups.items())}
 
 
@@ -241,9 +260,8 @@ def summarize(outcomes: Sequence[ExampleOutcome], *, checkpoint: str, data: Sequ
     steps = sum(o.trace_steps for o in outcomes)
     reasons: dict[str, int] = defaultdict(int)
     for o in outcomes:
-        if not o.correct:
-            why = o.reason if o.reason else f"valid but not the expert's subgoal ({o.predicted_action})"
-            reasons[_reason_kind(why) if o.reason else "valid, other subgoal"] += 1
+        if not o.progress:
+            reasons[_reason_kind(o.reason) if o.reason else "valid, but loses progress"] += 1
     return OfflineReport(
         checkpoint=checkpoint,
         data=list(data),
@@ -252,6 +270,7 @@ def summarize(outcomes: Sequence[ExampleOutcome], *, checkpoint: str, data: Sequ
         first_action_valid=round(_rate(outcomes, lambda o: o.valid), 4),
         op_object_accuracy=round(_rate(outcomes, lambda o: o.op_object_match), 4),
         first_action_correct=round(_rate(outcomes, lambda o: o.correct), 4),
+        first_action_progress=round(_rate(outcomes, lambda o: o.progress), 4),
         place_success=round(_rate(places, lambda o: o.correct), 4) if places else None,
         parse_ok=round(_rate(outcomes, lambda o: o.parse_ok), 4),
         completion_tokens=round(_mean([o.completion_tokens for o in outcomes]), 1),
