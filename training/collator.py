@@ -91,8 +91,14 @@ class Collator:
 
     # ---- one example ---------------------------------------------------------------------------------------------
     def prompt_batch(self, example: TrainingExample):
-        """The processor's output for the user turn: exactly what the runtime prefills."""
+        """The processor's output for the user turn: exactly what the runtime prefills (a perception example's
+        user turn is the image and its question)."""
         record = example.record
+        if example.is_perception:
+            return self.processor.apply_chat_template(
+                prompt_messages(load_image(example.image_path), record.question), add_generation_prompt=True,
+                tokenize=True, return_dict=True, return_tensors="pt",
+            )
         prompt = build_prompt(
             self.prompt_style,  # type: ignore[arg-type]
             goal=record.goal,
@@ -113,10 +119,13 @@ class Collator:
         record = example.record
         prompt = self.prompt_batch(example)
         prompt_ids = prompt["input_ids"][0].tolist()
-        answer_at = answer_offset(record.trace, self.prompt_style)
+        if example.is_perception:  # the whole answer is supervised, as a plan is
+            target, answer_at = record.answer, 0
+        else:
+            target, answer_at = record.trace, answer_offset(record.trace, self.prompt_style)
         if answer_at < 0:
             raise DataError(f"example {record.id}: the trace has no answer section for the {self.prompt_style} style")
-        assistant = self.tokenizer(record.trace + END_OF_TURN, add_special_tokens=False, return_offsets_mapping=True)
+        assistant = self.tokenizer(target + END_OF_TURN, add_special_tokens=False, return_offsets_mapping=True)
         ids = assistant["input_ids"]
         labels, trace_mask, plan_mask = [], [], []
         for token, (start, _) in zip(ids, assistant["offset_mapping"]):

@@ -37,6 +37,9 @@ class LoraSettings(_Section):
     alpha: float = Field(32, gt=0)
     dropout: float = Field(0.0, ge=0, lt=1)
     target_modules: list[str] = Field(default_factory=lambda: list(LANGUAGE_MODEL_PROJECTIONS))
+    # Train the whole input embedding and lm_head (saved with the adapter) instead of only the visual-thought rows:
+    # for a tiny base, whose matrices are small and whose pretraining never wrote most of the trace vocabulary.
+    train_embeddings: bool = False
 
     @model_validator(mode="after")
     def _no_all_linear(self) -> "LoraSettings":
@@ -56,6 +59,19 @@ class OptimSettings(_Section):
     epochs: float = Field(1.0, gt=0)
     max_steps: Optional[int] = Field(None, ge=1)  # optimizer steps; replaces the epoch count when set
     max_grad_norm: Optional[float] = Field(1.0, gt=0)
+
+
+class CheckSettings(_Section):
+    """What each finished stage is measured on, with the runtime that serves it (training/checks.py): the offline
+    evaluation (first action executed in the simulator) and the alignment probe. Both are skipped when unset."""
+
+    eval_data: list[str] = Field(default_factory=list)  # held-out dataset folders for `training evaluate`
+    eval_limit: int = Field(100, ge=1)
+    probe_data: list[str] = Field(default_factory=list)  # held-out folders whose traces carry thoughts (`always`)
+    probe_limit: int = Field(60, ge=2)
+    torch_threads: Optional[int] = Field(None, ge=1)
+
+    _lists = field_validator("eval_data", "probe_data", mode="before")(lambda cls, v: _folders(v))
 
 
 class StageConfig(_Section):
@@ -117,6 +133,7 @@ class TrainConfig(_Section):
     torch_threads: Optional[int] = Field(None, ge=1)  # CPU threads of torch (None: torch's default)
     lora: LoraSettings = Field(default_factory=LoraSettings)
     optim: OptimSettings = Field(default_factory=OptimSettings)
+    checks: CheckSettings = Field(default_factory=CheckSettings)
     stages: list[StageConfig] = Field(default_factory=seed_curriculum)
 
     _data_list = field_validator("data", mode="before")(lambda cls, v: _folders(v))

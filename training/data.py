@@ -2,7 +2,9 @@
 
 One line of ``examples.jsonl`` is one ``ExampleRecord``: the observation (``image``), the prompt's fields, the full
 assistant output (``trace``) and one ``ExampleStep`` per reasoning step. The visual thoughts of the trace are, in
-order, the steps whose modality is ``visual_thought``; each is aligned to that step's ``future_image``.
+order, the steps whose modality is ``visual_thought``; each is aligned to that step's ``future_image``. A perception
+folder (``datagen perception``) holds ``PerceptionRecord`` lines instead: an image, a question and its answer, for
+pretraining a base; they have no prompt style and no thoughts.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from typing import Sequence
 from pydantic import ValidationError
 
 from planner.grammar import VT_START, visual_thought_span
+from sim_harness.datagen.perception import PerceptionRecord
 from sim_harness.datagen.records import ExampleRecord
 
 EXAMPLES = "examples.jsonl"
@@ -26,8 +29,12 @@ class DataError(ValueError):
 
 @dataclass(frozen=True)
 class TrainingExample:
-    record: ExampleRecord
+    record: ExampleRecord | PerceptionRecord
     root: Path  # the dataset folder; the record's image paths are relative to it
+
+    @property
+    def is_perception(self) -> bool:
+        return isinstance(self.record, PerceptionRecord)
 
     @property
     def image_path(self) -> Path:
@@ -36,6 +43,8 @@ class TrainingExample:
     @property
     def thought_images(self) -> list[Path]:
         """The future image of each visual thought, in trace order."""
+        if self.is_perception:
+            return []
         return [self.root / s.future_image for s in self.record.steps if s.modality == "visual_thought"]
 
 
@@ -57,7 +66,8 @@ def _load_folder(root: Path, prompt_style: str, k: int) -> list[TrainingExample]
         if not line.strip():
             continue
         try:
-            record = ExampleRecord.model_validate_json(line)
+            kind = PerceptionRecord if '"kind":"perception"' in line.replace(" ", "") else ExampleRecord
+            record = kind.model_validate_json(line)
         except ValidationError as exc:
             raise DataError(f"{path}:{number}: not an example record ({exc.error_count()} errors: {exc.errors()[0]['msg']})") from exc
         example = TrainingExample(record, root)
@@ -70,6 +80,10 @@ def _load_folder(root: Path, prompt_style: str, k: int) -> list[TrainingExample]
 
 def _check(example: TrainingExample, where: str, prompt_style: str, k: int) -> None:
     record = example.record
+    if example.is_perception:  # any style may pretrain on scene descriptions
+        if not example.image_path.is_file():
+            raise DataError(f"{where}: image {example.image_path} not found")
+        return
     if record.style != prompt_style:
         raise DataError(f"{where}: written for the {record.style!r} prompt style, but the run trains {prompt_style!r}")
     n_thoughts = record.trace.count(VT_START)

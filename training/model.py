@@ -128,14 +128,18 @@ class Trainee:
 
 
 def lora_config(config: TrainConfig, vt_ids: VisualThoughtTokenIds) -> LoraConfig:
+    """LoRA on the language model's projections, plus the visual-thought token rows (or, with
+    ``lora.train_embeddings``, the whole embedding and lm_head)."""
     rows = list(vt_ids.as_tuple())
+    embeddings = {"modules_to_save": ["embed_tokens", "lm_head"]} if config.lora.train_embeddings else {
+        "trainable_token_indices": {"embed_tokens": rows, "lm_head": rows}}
     return LoraConfig(
         r=config.lora.r,
         lora_alpha=config.lora.alpha,
         lora_dropout=config.lora.dropout,
         target_modules=list(config.lora.target_modules),
-        trainable_token_indices={"embed_tokens": rows, "lm_head": rows},
         bias="none",
+        **embeddings,
     )
 
 

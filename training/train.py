@@ -7,6 +7,7 @@ Run folder (``out``)::
     base/                      a LoRA run's local base model (hard-linked copy), so the folder stands alone
     run/config.json            the settings the run was started with (a resumed run must match them)
     run/metrics.jsonl          one line per optimizer step: the loss components, lr, grad norm, tokens/s
+    run/checks.jsonl           one line per finished stage: its offline evaluation and alignment probe ([checks])
     run/visual_targets/        the Z_gt cache (unless visual_targets_cache points elsewhere)
     run/stages/<i>-<name>/     each finished stage, itself a servable checkpoint (renamed into place when complete)
     run/stages/<i>-<name>.resume/step-<n>/   the newest resumable state of an unfinished stage
@@ -39,6 +40,7 @@ from transformers import get_cosine_schedule_with_warmup
 
 from planner.manifest import Manifest
 
+from .checks import run_stage_checks
 from .collator import Collator
 from .config import StageConfig, TrainConfig
 from .data import TrainingExample, load_examples
@@ -88,6 +90,10 @@ class RunLayout:
     @property
     def metrics_file(self) -> Path:
         return self.run / "metrics.jsonl"
+
+    @property
+    def checks_file(self) -> Path:
+        return self.run / "checks.jsonl"
 
     def stage_dir(self, index: int, stage: StageConfig) -> Path:
         return self.run / "stages" / f"{index}-{stage.name}"
@@ -149,6 +155,9 @@ def run_curriculum(
                             progress)
             elif only_stage is None or index == only_stage:
                 log.info("stage %d (%s) is already finished: %s", index, stage.name, result)
+            if accelerator.is_main_process and result.is_dir():
+                run_stage_checks(config, stage.name, result, layout.checks_file)  # once per stage
+            accelerator.wait_for_everyone()
             previous = result
     finally:
         if metrics is not None:

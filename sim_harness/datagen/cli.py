@@ -2,6 +2,7 @@
 
     python -m sim_harness datagen --suite containment/train --n 2000 --seed 0 --workers 2 --out data/contain
     python -m sim_harness datagen variant --src data/contain --modality adaptive --share 0.5 --out data/contain-50
+    python -m sim_harness datagen perception --src data/contain --out data/contain-perception
 """
 
 from __future__ import annotations
@@ -101,3 +102,20 @@ def variant(
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(_summary(stats))
+
+
+@app.command()
+def perception(
+    src: Annotated[Path, typer.Option(help="A generated dataset folder.")],
+    out: Annotated[Path, typer.Option(help="Where to write the perception examples.")],
+    n: Annotated[Optional[int], typer.Option(help="Examples (default: one per rendered state of every demonstration).")] = None,
+) -> None:
+    """Write scene-description examples (object points, contents, where a held object fits) from a dataset's
+    rendered states, for pretraining a base that sees; no simulation, images are linked."""
+    from .perception import write_perception
+
+    try:
+        stats = write_perception(src, out, n=n)
+    except (DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(json.dumps(stats))
