@@ -375,14 +375,16 @@ class KitchenEnv:
         held = set(self.held())
         visible = [n for n in self._specs if n in held or (self._bodies[n] < len(counts)
                                                             and counts[self._bodies[n]] >= min_pixels)]
-        objects = [SceneObject(name=n, point=self._label_point(n)) for n in visible]
+        objects = [SceneObject(name=n, point=self.label_point(n)) for n in visible]
         return Observation(
             rgb=rgb, depth=depth, segmentation=seg, camera=self.camera, objects=objects,
             constraints=[f.line() for f in self.facts(visible)], goal=self.goal.sentence(), n_arms=self.n_arms,
             body_names=dict(self._names),
         )
 
-    def _label_point(self, name: str) -> tuple[float, float]:
+    def label_point(self, name: str) -> tuple[float, float]:
+        """The object's point as observations list it (0-1000): the projection of its box centre (the counter's:
+        its top's centre), rounded. No rendering."""
         lo, hi = self.aabb(name)
         centre = (lo + hi) / 2
         if self._specs[name].category == "counter":

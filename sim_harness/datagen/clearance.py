@@ -1,16 +1,20 @@
-"""Reference placements with room to spare: each place point of the expert's plan moved, within a small window, to
-the point with the widest margin of success.
+"""Reference placements a planner can learn: each place of the expert's plan moved to the comfortable spot nearest
+the target's listed point.
 
-The expert packs every region at once and pushes each object to one side (``geometry.pack``), which keeps room for
-what comes later but leaves its spots at the edge of feasibility: measured on containment/id and sorting/id, moving
-an expert point by 10 units (1 % of the image) in a random direction fails 21-31 % of the time, on a rim, an edge or a
-neighbour. A planner that learns from these points has to reproduce them to within a few units. Here each point is
-moved instead to the point of a window around it whose nearest failing point (on a grid of the window, as the
-simulator judges a place there) is farthest away; the expert then plans the rest of the episode from the state that
-placement leaves, so the plan stays feasible, and a candidate after which the expert finds no plan is passed over.
-The result is still an expert plan that succeeds when executed; its places are only as tight as the scene demands.
+The expert packs every region at once and pushes each object to one side (``geometry.pack``). That keeps room for
+what comes later, but its spots are an intricate function of the scene and sit at the edge of feasibility: measured
+on containment/id and sorting/id, moving an expert point by 10 units (1 % of the image) in a random direction fails
+21-31 % of the time, on a rim, an edge or a neighbour, and a tiny planner trained on them learns the hundreds digit
+of a coordinate and guesses the rest. A reference spot is chosen here instead as a planner can reason about it from
+what it is given: starting at the target's own point in the object list and moving outwards, the first spot where
+the object lands as the expert's does (same container, same support) with ``enough`` units of room on every side
+(every grid point that near succeeds too), and from which the expert can still finish the task. An empty
+container gets its object at its listed point; later objects go to the nearest free spot around it, and a
+placement that would block a later one is passed over for the next. Where no spot has that much room, the spot with
+the widest margin is taken; where none lets the expert finish, the expert's own spot stays. The expert replans the
+rest after every moved place, so the plan still executes and reaches the goal.
 
-Units are the contract's: image points in 0-1000.
+Units are the contract's image points, 0-1000.
 """
 
 from __future__ import annotations
@@ -23,63 +27,89 @@ from apivot_client.models import Action
 
 from sim_harness.expert import NoPlanFound
 
+Point = tuple[float, float]
+
 
 @dataclass(frozen=True)
 class ClearanceSearch:
-    half_width: float = 40.0  # the window: +/- this many units around the expert's point, on both axes
-    step: float = 8.0  # grid spacing of the window
-    enough: float = 24.0  # a margin this wide is enough: among such points the one nearest the expert's is taken
-    candidates: int = 4  # best-ranked points tried in turn until the expert can still finish from one
+    radius: float = 128.0  # how far from the target's point the search goes
+    step: float = 8.0  # grid spacing of the search around the target's point
+    enough: float = 36.0  # room (units) on every side that makes a spot comfortable
+    tries: int = 8  # comfortable spots checked for feasibility of the rest before settling for the widest margin
 
-    def offsets(self) -> list[tuple[float, float]]:
-        n = int(round(self.half_width / self.step))
-        return [(i * self.step, j * self.step) for i in range(-n, n + 1) for j in range(-n, n + 1)]
+    def grid(self) -> list[Point]:
+        """Offsets of the search grid, nearest first."""
+        n = int(self.radius // self.step)
+        cells = [(i * self.step, j * self.step) for i in range(-n, n + 1) for j in range(-n, n + 1)]
+        cells = [c for c in cells if math.hypot(*c) <= self.radius]
+        return sorted(cells, key=lambda c: (math.hypot(*c), c))
 
-
-def _point(action: Action, offset: tuple[float, float]) -> tuple[float, float]:
-    u, v = action.point  # type: ignore[misc]
-    return (min(1000.0, max(0.0, round(u + offset[0]))), min(1000.0, max(0.0, round(v + offset[1]))))
-
-
-def _outcome(env, action: Action) -> Optional[tuple]:
-    """Where the object ends up (its container and its support) when the place succeeds; None when it fails."""
-    with env.snapshot():
-        if not env.step(action).ok:
-            return None
-        return (env.container_of(action.object), env.parent(action.object))
+    def neighbourhood(self) -> list[Point]:
+        """Offsets of the grid points within ``enough`` of a spot (the spot itself excluded)."""
+        n = int(math.ceil(self.enough / self.step))
+        return [(i * self.step, j * self.step) for i in range(-n, n + 1) for j in range(-n, n + 1)
+                if 0 < math.hypot(i * self.step, j * self.step) <= self.enough]
 
 
-def margins(env, action: Action, search: ClearanceSearch) -> dict[tuple[float, float], float]:
-    """For every grid point of the window where the place succeeds with the expert's outcome (the same container
-    and support: a point that lands on a rim instead of inside is a failure here), the distance (units) to the
-    nearest grid point where it does not, or to the window's edge, whichever is nearer."""
-    wanted = _outcome(env, action)
-    ok = {}
-    for offset in search.offsets():
-        placed = Action(op="place", object=action.object, target=action.target, point=_point(action, offset))
-        ok[offset] = wanted is not None and _outcome(env, placed) == wanted
-    failing = [o for o, good in ok.items() if not good]
-    out = {}
-    for offset, good in ok.items():
-        if not good:
+class _Landing:
+    """Whether a place of the held object at a point lands as the expert's does; memoised per point."""
+
+    def __init__(self, env, action: Action):
+        self.env, self.action = env, action
+        self.wanted = self._outcome(action.point)
+        self._cache: dict[Point, bool] = {}
+
+    def _outcome(self, point) -> Optional[tuple]:
+        with self.env.snapshot():
+            placed = Action(op="place", object=self.action.object, target=self.action.target, point=point)
+            if not self.env.step(placed).ok:
+                return None
+            return (self.env.container_of(self.action.object), self.env.parent(self.action.object))
+
+    def ok(self, point: Point) -> bool:
+        if not (0 <= point[0] <= 1000 and 0 <= point[1] <= 1000):
+            return False
+        if point not in self._cache:
+            self._cache[point] = self.wanted is not None and self._outcome(point) == self.wanted
+        return self._cache[point]
+
+    def margin(self, point: Point, search: ClearanceSearch) -> float:
+        """Distance to the nearest failing grid point within ``enough`` (``enough`` when there is none)."""
+        failing = [math.hypot(*d) for d in search.neighbourhood() if not self.ok((point[0] + d[0], point[1] + d[1]))]
+        return min(failing, default=search.enough)
+
+
+def comfortable_spot(env, action: Action, search: ClearanceSearch, feasible) -> Optional[Point]:
+    """The spot for ``action`` (a place of the held object): the comfortable spot nearest the target's listed point
+    for which ``feasible(point)`` holds, else the feasible spot of widest margin; None when none is feasible."""
+    landing = _Landing(env, action)
+    if landing.wanted is None:
+        return None
+    anchor_u, anchor_v = env.label_point(action.target)
+    tried = 0
+    best: Optional[tuple[float, Point]] = None  # (margin, point) of the widest spot not yet rejected
+    for du, dv in search.grid():
+        point = (float(round(anchor_u + du)), float(round(anchor_v + dv)))
+        if not landing.ok(point):
             continue
-        edge = search.half_width + search.step - max(abs(offset[0]), abs(offset[1]))
-        nearest = min((math.dist(offset, f) for f in failing), default=math.inf)
-        out[offset] = min(edge, nearest)
-    return out
-
-
-def ranked(margin_of: dict[tuple[float, float], float], search: ClearanceSearch) -> list[tuple[float, float]]:
-    """Window offsets best first: the widest margin (capped at ``enough``), then the nearest to the expert's point."""
-    return sorted(margin_of, key=lambda o: (-min(margin_of[o], search.enough), math.hypot(*o), o))
+        margin = landing.margin(point, search)
+        if margin >= search.enough:
+            if tried >= search.tries:
+                continue
+            tried += 1
+            if feasible(point):
+                return point
+        elif best is None or margin > best[0]:
+            best = (margin, point)
+    if best is not None and feasible(best[1]):
+        return best[1]
+    return None
 
 
 def widened_plan(env, expert, search: ClearanceSearch = ClearanceSearch(), *, max_actions: int = 64) -> list[Action]:
-    """The expert's plan from the env's state with each place point widened; the env is left as it was.
-
-    ``expert`` is an ``ExpertPlanner``. Each place is widened in the state the earlier (widened) actions leave, and
-    the expert replans the rest whenever a point moved, so every returned plan executes and reaches the goal.
-    """
+    """The expert's plan from the env's state with each place moved to its comfortable spot; the env is left as
+    it was. ``expert`` is an ``ExpertPlanner``; it replans the rest whenever a place moved, so every returned plan
+    executes and reaches the goal."""
     out: list[Action] = []
     with env.snapshot():
         plan = list(expert.plan(env))
@@ -88,7 +118,7 @@ def widened_plan(env, expert, search: ClearanceSearch = ClearanceSearch(), *, ma
                 raise RuntimeError(f"widening did not converge within {max_actions} actions")
             action = plan.pop(0)
             if action.op == "place":
-                action, replanned = _widen_one(env, expert, action, search)
+                action, replanned = _move_place(env, expert, action, search)
                 if replanned is not None:
                     plan = replanned
             result = env.step(action)
@@ -100,18 +130,21 @@ def widened_plan(env, expert, search: ClearanceSearch = ClearanceSearch(), *, ma
     return out
 
 
-def _widen_one(env, expert, action: Action, search: ClearanceSearch) -> tuple[Action, Optional[list[Action]]]:
-    """The widened place and the expert's plan after it (None: the point did not move, the old plan stands)."""
-    margin_of = margins(env, action, search)
-    for offset in ranked(margin_of, search)[: search.candidates]:
-        if offset == (0.0, 0.0):
-            return action, None
-        moved = Action(op="place", object=action.object, target=action.target, point=_point(action, offset))
+def _move_place(env, expert, action: Action, search: ClearanceSearch) -> tuple[Action, Optional[list[Action]]]:
+    """The moved place and the expert's plan after it (None: the place did not move, the old plan stands)."""
+    rests: dict[Point, list[Action]] = {}
+
+    def feasible(point: Point) -> bool:
+        moved = Action(op="place", object=action.object, target=action.target, point=point)
         with env.snapshot():
             env.step(moved)
             try:
-                rest = list(expert.plan(env))
-            except NoPlanFound:  # the expert finds no way to finish from there: try the next point
-                continue
-        return moved, rest
-    return action, None
+                rests[point] = list(expert.plan(env))
+            except NoPlanFound:  # the expert finds no way to finish from there
+                return False
+        return True
+
+    point = comfortable_spot(env, action, search, feasible)
+    if point is None or point == tuple(action.point):  # type: ignore[arg-type]
+        return action, None
+    return Action(op="place", object=action.object, target=action.target, point=point), rests[point]
