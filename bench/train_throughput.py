@@ -8,10 +8,13 @@ of optimizer steps, the first step (warm-up) left out.
    batch 1 x accumulation 4).
 2. The same without the visual loss (lambda_vis 0, f_phi frozen): what the alignment costs.
 3. The same 4 examples per step as one padded batch of 4 (batch 4 x accumulation 1): what batching does on CPU.
+4. The tiny config with ``latent_feedback = "projected"``: every later token reads its thought's pads recomputed
+   from Z = f_phi(H), computed exactly as the runtime decodes (one segment per thought over a KV cache).
 
 The variants take turns for --repeats rounds and each keeps its best round, so a busy machine slows them alike.
-Last line: one JSON object with ``train_tokens_per_s``, ``visual_loss_cost_ratio`` (without / with) and
-``padded_batch4_vs_config`` (batch 4 x 1 tokens/s over the config's), and the figures they come from.
+Last line: one JSON object with ``train_tokens_per_s``, ``visual_loss_cost_ratio`` (without / with),
+``padded_batch4_vs_config`` (batch 4 x 1 tokens/s over the config's) and ``projected_vs_none`` (tokens/s with
+projected feedback over the config's, which has none), and the figures they come from.
 
     python bench/train_throughput.py [--data DIR] [--steps 6] [--repeats 2] [--threads N]
 
@@ -47,10 +50,12 @@ def generate_data(folder: Path, n: int) -> Path:
     return folder / "always"
 
 
-def throughput(config, out: Path, *, batch_size: int, grad_accum: int, lambda_vis: float) -> dict:
+def throughput(config, out: Path, *, batch_size: int, grad_accum: int, lambda_vis: float,
+               latent_feedback: str = "none") -> dict:
     stage = StageConfig(name="generation", lambda_vis=lambda_vis)
     optim = config.optim.model_copy(update={"batch_size": batch_size, "grad_accum": grad_accum})
-    variant = config.model_copy(update={"out": str(out), "stages": [stage], "optim": optim})
+    variant = config.model_copy(update={"out": str(out), "stages": [stage], "optim": optim,
+                                        "latent_feedback": latent_feedback})
     run_curriculum(variant, progress=False)
     steps = read_metrics(RunLayout(out).metrics_file)[1:]  # the first step warms up
     tokens = sum(r["tokens"] for r in steps)
@@ -82,6 +87,8 @@ def main() -> None:
             "tiny_config": dict(batch_size=optim.batch_size, grad_accum=optim.grad_accum, lambda_vis=5.0),
             "no_visual_loss": dict(batch_size=optim.batch_size, grad_accum=optim.grad_accum, lambda_vis=0.0),
             "padded_batch4": dict(batch_size=4, grad_accum=1, lambda_vis=5.0),
+            "projected_feedback": dict(batch_size=optim.batch_size, grad_accum=optim.grad_accum, lambda_vis=5.0,
+                                       latent_feedback="projected"),
         }
         best: dict[str, dict] = {}
         for round_ in range(args.repeats):
@@ -95,6 +102,7 @@ def main() -> None:
         "train_tokens_per_s": best["tiny_config"]["tokens_per_s"],
         "visual_loss_cost_ratio": round(best["no_visual_loss"]["tokens_per_s"] / best["tiny_config"]["tokens_per_s"], 3),
         "padded_batch4_vs_config": round(best["padded_batch4"]["tokens_per_s"] / best["tiny_config"]["tokens_per_s"], 3),
+        "projected_vs_none": round(best["projected_feedback"]["tokens_per_s"] / best["tiny_config"]["tokens_per_s"], 3),
         **best,
         "steps_timed": args.steps - 1,
         "repeats": args.repeats,
