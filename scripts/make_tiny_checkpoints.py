@@ -3,11 +3,11 @@
     python scripts/make_tiny_checkpoints.py [--config configs/tiny/pipeline.toml]
 
 Data flows one way, each step through the project's own CLI or API:
-  1. reference-trace datasets of containment/train and sorting/train   (python -m sim_harness datagen)
-     and their `always` and `text` variants                              (python -m sim_harness datagen variant)
-  2. a tokenizer trained on every prompt and trace of them, and a random tiny Qwen3-VL base (planner.tiny)
-  3. the base's text-only pretraining                                    (python -m training curriculum)
-  4. apivot-tiny (the three-stage curriculum) and text-tiny (text-only SFT), both from that base
+  1. reference-trace datasets of containment/train and sorting/train, and held-out ones of the id splits under
+     another seed (python -m sim_harness datagen), with their `always`, `text` and `perception` variants
+  2. a tokenizer trained on every prompt (both templates) and trace of them, and a random tiny Qwen3-VL base
+  3. the base's pretraining on scene descriptions: where objects are, what holds what, where things fit
+  4. apivot-tiny (the three-stage curriculum) and text-tiny (text-only SFT), both from that base, side by side
   5. the shipped folders: checkpoints/tiny-base (the base, servable as the no-adapter text-prompt baseline),
      checkpoints/apivot-tiny and checkpoints/text-tiny (adapters + f_phi naming ../tiny-base/base)
 
@@ -63,7 +63,8 @@ def _complete_checkpoint(folder: Path) -> bool:
 
 
 def tokenizer_corpus(dataset_folders: list[Path]) -> list[str]:
-    """Every prompt (in its example's style, in both templates) and every trace of the datasets."""
+    """Every prompt (in its example's style, in both templates) and every trace of the datasets; a perception
+    folder's questions and answers."""
     from apivot_client.models import SceneObject
     from planner.prompts import PROMPT_TEMPLATES, build_prompt
 
@@ -72,6 +73,9 @@ def tokenizer_corpus(dataset_folders: list[Path]) -> list[str]:
         with (folder / "examples.jsonl").open() as fh:
             for line in fh:
                 ex = json.loads(line)
+                if ex.get("kind") == "perception":
+                    texts += [ex["question"], ex["answer"]]
+                    continue
                 objects = [SceneObject.model_validate(o) for o in ex["objects"]]
                 for template in PROMPT_TEMPLATES:
                     texts.append(build_prompt(ex["style"], goal=ex["goal"], objects=objects,
@@ -140,6 +144,57 @@ def package(runs: dict[str, Path], dest: Path) -> None:
     package_adapter(runs["text"], "text-tiny", dest)
 
 
+def _datasets(cfg: dict, data: Path, timings: Timings) -> list[Path]:
+    """Every dataset and variant of the recipe; returns the folders whose prompts and traces the tokenizer reads."""
+    folders = []
+    for ds in cfg["datasets"]:
+        src = data / ds["name"]
+        seed, workers = str(ds.get("seed", cfg["seed"])), str(cfg["workers"])
+        timings.step(f"datagen {ds['name']}", _complete_dataset(src), lambda src=src, ds=ds, seed=seed, workers=workers: _run(
+            "-m", "sim_harness", "datagen", "--suite", ds["suite"], "--n", str(ds["n"]), "--seed", seed,
+            "--workers", workers, "--out", str(src), "--no-progress"))
+        if "adaptive_threshold" in ds:  # the source's own adaptive variant, rewritten with the recipe's threshold
+            marker = src / ".adaptive_threshold"
+            wanted = str(ds["adaptive_threshold"])
+            done = marker.is_file() and marker.read_text() == wanted and _complete_dataset(src)
+            timings.step(f"variant {ds['name']} (adaptive)", done, lambda src=src, wanted=wanted, marker=marker: (
+                _run("-m", "sim_harness", "datagen", "variant", "--src", str(src), "--modality", "adaptive",
+                     "--threshold", wanted, "--out", str(src)), marker.write_text(wanted)))
+        folders.append(src)
+        for variant in ds.get("variants", []):
+            out = data / f"{ds['name']}-{variant}"
+            args = (["perception", "--src", str(src), "--out", str(out)] if variant == "perception" else
+                    ["variant", "--src", str(src), "--modality", variant, "--out", str(out)])
+            timings.step(f"variant {out.name}", _complete_dataset(out), lambda args=args: _run(
+                "-m", "sim_harness", "datagen", *args))
+            folders.append(out)
+    return folders
+
+
+def _train(waves: list[list[str]], configs: dict[str, str], timings: Timings) -> dict[str, Path]:
+    """The training runs, wave by wave; the runs of one wave train side by side (each its own process)."""
+    runs = {key: ROOT / tomllib.loads((ROOT / config).read_text())["out"] for key, config in configs.items()}
+    for wave in waves:
+        todo = [key for key in wave if not _complete_checkpoint(runs[key])]
+        for key in sorted(set(wave) - set(todo)):
+            print(f"= train {key}: complete, skipped", flush=True)
+        if not todo:
+            continue
+
+        def train_wave(todo=todo) -> None:
+            processes = []
+            for key in todo:
+                command = [sys.executable, "-m", "training", "curriculum", "--config", configs[key], "--no-progress"]
+                print("+", " ".join(command[1:]), flush=True)
+                processes.append((key, subprocess.Popen(command, cwd=ROOT)))
+            failed = [key for key, process in processes if process.wait() != 0]
+            if failed:
+                raise SystemExit(f"training failed: {', '.join(failed)} (run the command again to resume)")
+
+        timings.step("train " + " + ".join(todo), False, train_wave)
+    return runs
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=ROOT / "configs" / "tiny" / "pipeline.toml")
@@ -147,33 +202,18 @@ def main() -> None:
     cfg = tomllib.loads(args.config.read_text())
     work, data, dest = ROOT / cfg["work"], ROOT / cfg["data"], ROOT / cfg["checkpoints"]
     timings = Timings(work / "timings.json")
-    seed, workers = str(cfg["seed"]), str(cfg["workers"])
+    started = time.perf_counter()
 
-    variants = []
-    for ds in cfg["datasets"]:
-        src = data / ds["name"]
-        timings.step(f"datagen {ds['name']}", _complete_dataset(src), lambda src=src, ds=ds: _run(
-            "-m", "sim_harness", "datagen", "--suite", ds["suite"], "--n", str(ds["n"]), "--seed", seed,
-            "--workers", workers, "--out", str(src)))
-        variants.append(src)
-        for modality in ("always", "text"):
-            out = data / f"{ds['name']}-{modality}"
-            timings.step(f"variant {out.name}", _complete_dataset(out), lambda src=src, out=out, modality=modality: _run(
-                "-m", "sim_harness", "datagen", "variant", "--src", str(src), "--modality", modality, "--out", str(out)))
-            variants.append(out)
-
+    corpus = _datasets(cfg, data, timings)
     random_base = work / "random"
     timings.step("tokenizer + random base", _complete_checkpoint(random_base), lambda: build_random_base(
-        random_base, ROOT / cfg["tokenizer"]["model"], cfg["tokenizer"]["vocab_size"], cfg["seed"], variants))
-
-    runs = {}
-    for key, config in cfg["training"].items():
-        out = ROOT / tomllib.loads((ROOT / config).read_text())["out"]
-        timings.step(f"train {key}", _complete_checkpoint(out), lambda config=config: _run(
-            "-m", "training", "curriculum", "--config", config))
-        runs[key] = out
-
+        random_base, ROOT / cfg["tokenizer"]["model"], cfg["tokenizer"]["vocab_size"], cfg["seed"], corpus))
+    training = cfg["training"]
+    runs = _train(training["waves"], training["configs"], timings)
     timings.step("package", False, lambda: package(runs, dest))
+    timings.data["this_invocation_s"] = round(time.perf_counter() - started, 1)
+    timings.data["total_s"] = round(sum(v for k, v in timings.data.items() if k not in ("this_invocation_s", "total_s")), 1)
+    timings.path.write_text(json.dumps(timings.data, indent=2) + "\n")
     print(json.dumps(timings.data), flush=True)
 
 
