@@ -92,10 +92,12 @@ def test_a_valid_action_that_is_not_the_experts_subgoal_is_not_correct(examples)
     assert detour.valid and not detour.progress
 
 
-def test_select_spreads_a_limit_over_the_data():
+def test_select_draws_a_seeded_sample_in_order_without_aliasing():
     assert select(list(range(10)), None) == list(range(10))
-    assert select(list(range(10)), 3) == [0, 3, 6]
     assert select(list(range(4)), 9) == [0, 1, 2, 3]
+    picked = select(list(range(1000)), 100)
+    assert picked == sorted(set(picked)) and len(picked) == 100 and picked == select(list(range(1000)), 100)
+    assert 30 < sum(i % 2 for i in picked) < 70  # both parities: picks and places of a pick/place rhythm
 
 
 def test_the_command_evaluates_a_checkpoint_and_prints_one_json_object(tiny_checkpoint, training_data, tmp_path):

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import base64
 import json
-import math
+import random
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
@@ -100,12 +100,12 @@ def _mean(values: Sequence[float]) -> float:
     return sum(values) / len(values) if values else float("nan")
 
 
-def select(examples: Sequence[TrainingExample], limit: Optional[int]) -> list[TrainingExample]:
-    """``limit`` examples spread evenly over the dataset (so every instance region is represented), in order."""
+def select(examples: Sequence[TrainingExample], limit: Optional[int], seed: int = 0) -> list[TrainingExample]:
+    """``limit`` examples drawn without replacement by a seeded generator, in dataset order. (Evenly spaced indices
+    would alias with the plans' pick/place rhythm: every second example of a sorting set is a pick.)"""
     if limit is None or limit >= len(examples):
         return list(examples)
-    step = len(examples) / limit
-    return [examples[math.floor(i * step)] for i in range(limit)]
+    return [examples[i] for i in sorted(random.Random(seed).sample(range(len(examples)), limit))]
 
 
 def same_subgoal_action(predicted: Action, expert: Action) -> bool:
