@@ -61,27 +61,58 @@ class VisualThoughtTokenIds:
         return (self.start, self.pad, self.end)
 
 
-def select_device(device: Optional[str | torch.device] = None, dtype: Optional[torch.dtype] = None):
-    """cuda + bfloat16 when a GPU is present, else cpu + float32; either can be forced."""
-    device = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if dtype is None:
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def select_device(device: Optional[str | torch.device] = None, dtype: Optional[str | torch.dtype] = None):
+    """cuda + bfloat16 when a GPU is present, else cpu + float32; either can be forced (``None`` or ``"auto"``: the
+    default; a dtype by name: float32, bfloat16, float16)."""
+    if device is None or device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ModelLoadError(f"device {device} asked for, but torch sees no CUDA GPU (torch {torch.__version__}, "
+                             f"CUDA build: {torch.version.cuda or 'none'})")
+    if dtype is None or dtype == "auto":
         dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    elif isinstance(dtype, str):
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype must be auto or one of {', '.join(DTYPES)}, got {dtype!r}")
+        dtype = DTYPES[dtype]
     return device, dtype
 
 
+def require_local_or_cached(ref: str) -> None:
+    """A reference that is neither a folder nor a hub id in the local Hugging Face cache fails here, with one error
+    that names the cache it looked in and how to fill it (nothing is downloaded unless asked)."""
+    if Path(ref).is_dir():
+        return
+    from huggingface_hub import constants, try_to_load_from_cache
+    from huggingface_hub.errors import HFValidationError
+
+    try:
+        cached = try_to_load_from_cache(ref, "config.json")
+    except HFValidationError:  # not a hub id at all: a path that does not exist
+        raise ModelLoadError(f"{ref!r} is not a folder (nothing exists at {Path(ref).resolve()}) and not a hub id")
+    if not isinstance(cached, str):
+        folder = Path(constants.HF_HUB_CACHE) / f"models--{ref.replace('/', '--')}"
+        raise ModelLoadError(
+            f"{ref!r} is not a local folder and is not in the Hugging Face cache ({folder} has no snapshot with a "
+            f"config.json; the cache is {constants.HF_HUB_CACHE}, set by HF_HUB_CACHE or HF_HOME). Fill it with "
+            f"`hf download {ref}` where the hub is reachable (then copy that cache folder here, or point HF_HUB_CACHE "
+            f"at it), or name a local model folder instead; nothing is downloaded unless allow_download is set"
+        )
+
+
 def _not_found(ref: str, what: str, exc: Exception) -> ModelLoadError:
-    local = Path(ref).exists()
-    hint = (
-        "the folder exists but is incomplete"
-        if local
-        else "it is not a local folder; a hub id is only read from the local Hugging Face cache "
-        "(download it first, e.g. `hf download " + ref + "`, or pass allow_download=True)"
-    )
-    return ModelLoadError(f"cannot load the {what} from {ref!r}: {hint} ({type(exc).__name__}: {exc})")
+    where = "the folder exists but is incomplete" if Path(ref).exists() else "the hub could not provide it"
+    return ModelLoadError(f"cannot load the {what} from {ref!r}: {where} ({type(exc).__name__}: {exc})")
 
 
 def load_processor(ref: str, *, allow_download: bool = False) -> ImageTextProcessor:
     """Processor (PIL image processor, tokenizer, chat template) from a local folder or a cached hub id."""
+    if not allow_download:
+        require_local_or_cached(ref)
     try:
         image_processor = Qwen2VLImageProcessorPil.from_pretrained(ref, local_files_only=not allow_download)
         return ImageTextProcessor.from_pretrained(
@@ -92,11 +123,21 @@ def load_processor(ref: str, *, allow_download: bool = False) -> ImageTextProces
 
 
 def load_base_model(
-    ref: str, *, device: torch.device, dtype: torch.dtype, allow_download: bool = False
+    ref: str,
+    *,
+    device: torch.device,
+    dtype: torch.dtype,
+    allow_download: bool = False,
+    attn_implementation: Optional[str] = None,
 ) -> Qwen3VLForConditionalGeneration:
+    """``attn_implementation``: transformers' attention kernel (sdpa, eager, flash_attention_2, ...; None: its
+    default, sdpa where torch has it)."""
+    if not allow_download:
+        require_local_or_cached(ref)
     try:
         model = Qwen3VLForConditionalGeneration.from_pretrained(
-            ref, dtype=dtype, device_map=str(device), local_files_only=not allow_download
+            ref, dtype=dtype, device_map=str(device), local_files_only=not allow_download,
+            attn_implementation=attn_implementation,
         )
     except (OSError, ValueError) as exc:
         raise _not_found(ref, "base model", exc) from exc
@@ -236,8 +277,9 @@ def load_planner_model(
     manifest: Optional[Manifest] = None,
     *,
     device: Optional[str | torch.device] = None,
-    dtype: Optional[torch.dtype] = None,
+    dtype: Optional[str | torch.dtype] = None,
     allow_download: bool = False,
+    attn_implementation: Optional[str] = None,
 ) -> PlannerModel:
     """Load a checkpoint for inference: base -> visual-thought tokens -> adapter (merged) -> f_phi."""
     checkpoint_dir = Path(checkpoint_dir)
@@ -248,7 +290,8 @@ def load_planner_model(
     base_ref = resolve_ref(checkpoint_dir, manifest.base_model)
     processor_ref = resolve_ref(checkpoint_dir, manifest.processor or manifest.base_model)
     processor = load_processor(processor_ref, allow_download=allow_download)
-    model = load_base_model(base_ref, device=device, dtype=dtype, allow_download=allow_download)
+    model = load_base_model(base_ref, device=device, dtype=dtype, allow_download=allow_download,
+                            attn_implementation=attn_implementation)
     check_processor_matches_model(processor, model)
     vt_ids = add_visual_thought_tokens(model, processor.tokenizer, manifest.visual_thought_tokens)
     adapter_ref = None

@@ -54,16 +54,19 @@ class ModelPlanner(Planner):
         *,
         name: Optional[str] = None,
         device: Optional[str | torch.device] = None,
-        dtype: Optional[torch.dtype] = None,
+        dtype: Optional[str | torch.dtype] = None,
         allow_download: bool = False,
         compile_decode: bool = False,
+        attn_implementation: Optional[str] = None,
     ) -> "ModelPlanner":
-        """Load a model checkpoint; nothing is downloaded unless ``allow_download``. ``compile_decode``: compile the
-        decode step at ``warmup`` (see ``planner.decoding``)."""
+        """Load a model checkpoint; nothing is downloaded unless ``allow_download``. ``device`` / ``dtype``: as
+        ``planner.modeling.select_device`` reads them; ``attn_implementation``: transformers' attention kernel;
+        ``compile_decode``: compile the decode step at ``warmup`` (see ``planner.decoding``)."""
         checkpoint_dir = Path(checkpoint_dir)
         manifest = manifest or Manifest.load(checkpoint_dir)
         bundle = load_planner_model(
-            checkpoint_dir, manifest, device=device, dtype=dtype, allow_download=allow_download
+            checkpoint_dir, manifest, device=device, dtype=dtype, allow_download=allow_download,
+            attn_implementation=attn_implementation,
         )
         return cls(name or manifest.name, checkpoint_dir, manifest, bundle, compile_decode=compile_decode)
 

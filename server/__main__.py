@@ -43,7 +43,16 @@ def serve(
     compile_decode: bool = typer.Option(
         DEFAULTS.compile_decode,
         help="Compile model planners' decode step (one token, one visual thought) with torch.compile at warm-up (slower start, faster "
-        "decoding; on a CPU it needs a C++ compiler, and without one the step stays eager).",
+        "decoding; on a CPU it needs a C++ compiler, and without one the step stays eager; on CUDA the step is captured in CUDA "
+        "graphs).",
+    ),
+    device: str = typer.Option(DEFAULTS.device, help="Model planners' device: auto (cuda when present, else cpu), cpu, cuda, cuda:N."),
+    dtype: str = typer.Option(
+        DEFAULTS.dtype, help="Model planners' weights: auto (bfloat16 on cuda, float32 on cpu), float32, bfloat16, float16."
+    ),
+    attn_implementation: str = typer.Option(
+        DEFAULTS.attn_implementation,
+        help="Attention kernel of model planners (transformers'): sdpa, eager, flash_attention_2, flash_attention_3, flex_attention.",
     ),
 ) -> None:
     if ctx.invoked_subcommand is not None:
@@ -63,6 +72,9 @@ def serve(
         log_level=log_level,
         torch_threads=torch_threads,
         compile_decode=compile_decode,
+        device=device,
+        dtype=dtype,
+        attn_implementation=attn_implementation,
     )
     try:
         app = create_app(config)

@@ -12,6 +12,12 @@ from planner.manifest import Manifest
 API_KEY_ENV = "APIVOT_API_KEY"
 MiB = 1 << 20
 
+_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+DTYPE_CHOICES = ("auto", "float32", "bfloat16", "float16")
+# transformers' built-in kernels: sdpa (torch's scaled_dot_product_attention), eager (plain matmuls), flash attention
+# 2 / 3 (their packages must be installed) and flex attention.
+ATTN_IMPLEMENTATIONS = ("sdpa", "eager", "flash_attention_2", "flash_attention_3", "flex_attention")
+
 _NAMED = re.compile(r"^(?P<name>[A-Za-z0-9][A-Za-z0-9._\-]*)=(?P<dir>.+)$")
 
 
@@ -44,6 +50,9 @@ class ServerConfig:
     log_level: str = "info"
     torch_threads: Optional[int] = None  # torch intra-op threads, set before planners load (None: torch's default)
     compile_decode: bool = False  # model planners compile their decode step (one token, one visual thought) at warm-up (torch.compile)
+    device: str = "auto"  # model planners' device: auto (cuda when present, else cpu), cpu, cuda, cuda:N
+    dtype: str = "auto"  # model planners' weights: auto (bfloat16 on cuda, float32 on cpu), float32, bfloat16, float16
+    attn_implementation: str = "sdpa"  # transformers' attention kernel of model planners
 
     def validate(self) -> None:
         limits = {
@@ -63,8 +72,20 @@ class ServerConfig:
             raise ValueError(f"port must be in [0, 65535], got {self.port}")
         if self.api_key is not None and not self.api_key.strip():
             raise ValueError("api_key must not be empty")
+        if not _DEVICE.match(self.device):
+            raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
+        if self.dtype not in DTYPE_CHOICES:
+            raise ValueError(f"dtype must be one of {', '.join(DTYPE_CHOICES)}, got {self.dtype!r}")
+        if self.attn_implementation not in ATTN_IMPLEMENTATIONS:
+            raise ValueError(f"attn_implementation must be one of {', '.join(ATTN_IMPLEMENTATIONS)}, "
+                             f"got {self.attn_implementation!r}")
         # Cheap checks of every checkpoint before anything loads: a manifest that reads, and unique planner names.
         names = [spec.name or Manifest.load(spec.path).name for spec in self.checkpoints]
         repeated = sorted({n for n in names if names.count(n) > 1})
         if repeated:
             raise ValueError(f"planner name(s) {', '.join(repeated)} given twice; name them with NAME=DIR")
+
+    def model_options(self) -> dict:
+        """What every model planner is loaded with (``ModelPlanner.from_checkpoint``'s keyword arguments)."""
+        return {"compile_decode": self.compile_decode, "device": self.device, "dtype": self.dtype,
+                "attn_implementation": self.attn_implementation}

@@ -116,7 +116,7 @@ class PlannerService:
     def _load(self, spec: CheckpointSpec) -> None:
         started = time.perf_counter()
         manifest = Manifest.load(spec.path)
-        options = {"compile_decode": self.config.compile_decode} if manifest.kind == "model" else {}  # a model's own
+        options = self.config.model_options() if manifest.kind == "model" else {}  # a model's own
         planner = load_planner(spec.path, name=spec.name, manifest=manifest, **options)
         planner.warmup()
         self.workers[planner.name] = PlannerWorker(planner, self.config.queue_size, self.metrics)
