@@ -192,7 +192,7 @@ class Decoder:
         return n == 1 or n == self.k + 2
 
     def _compile_step(self, batch) -> None:
-        """Swap in ``torch.compile(cached_step)`` if it compiles here and gives the eager step's logits and states.
+        """Swap in ``torch.compile(cached_step)`` if it compiles here and agrees with the eager step.
 
         Two graphs serve every request: one token and one visual thought; the cache length is marked dynamic
         (requests differ in prompt and budget, caches grow), every other shape is fixed. On a CPU the C++ wrapper and
@@ -200,22 +200,40 @@ class Decoder:
         model. The graphs read the weights at every call, so a second planner of the same architecture runs them with
         its own weights; one of another architecture gets them too (the module guards are skipped), fails the check
         below and decodes eagerly.
+
+        On CUDA the step is also captured in CUDA graphs (inductor's cudagraph trees, what mode="reduce-overhead"
+        turns on): at batch 1 an 8B step is ~36 x 15 small kernels whose launches cost about as much as reading the
+        weights, and one graph replay launches them all. They apply here because StaticCache marks its key/value
+        tensors as static addresses (mutated in place, never copied into the graph); a new cache (each request, each
+        growth) is a new address, for which the tree records once more, without counting against its re-record
+        limit. Hand-written ``torch.cuda.graphs`` would need one cache at fixed addresses shared by all requests.
+        Outputs live in the graphs' memory pool and are overwritten by the next replay, so they are copied out
+        (an [n, d] state and a [V] row).
+
+        The check (``step_disagreement``) feeds one token and one visual thought three times (a CUDA graph is warmed
+        up, then recorded, then replayed) through the eager and the compiled step from the same prompt.
         """
-        on_cpu = self.bundle.device.type == "cpu"
-        options = {"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe, "cpp_wrapper": on_cpu}
+        on_cpu, on_cuda = self.bundle.device.type == "cpu", self.bundle.device.type == "cuda"
+        options = {"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe, "cpp_wrapper": on_cpu,
+                   "triton.cudagraphs": on_cuda}
         compiled = torch.compile(self.cached_step, fullgraph=True, dynamic=False, options=options)
+        if on_cuda:
+            graphed = compiled
+
+            def compiled(*args):
+                hidden, logits = graphed(*args)
+                return hidden.clone(), logits.clone()
+
         span = self.vt.span(self.k)
-        reference = CachedSequence(self, batch, capacity=len(span) + 1)
-        trial = CachedSequence(self, batch, capacity=len(span) + 1)
-        token = [int(torch.argmax(reference.logits))]
-        expected = [reference.feed(token), reference.feed(span)]  # eager: [1, d], [K + 2, d]
+        capacity = 3 * (1 + len(span)) + 1
+        reference = CachedSequence(self, batch, capacity=capacity)
+        feeds = [[int(torch.argmax(reference.logits))], span] * 3
+        expected = [(reference.feed(ids).clone(), reference.logits.clone()) for ids in feeds]  # eager
+        trial = CachedSequence(self, batch, capacity=capacity)
         started = time.perf_counter()
         try:
             self.step = compiled
-            got = [trial.feed(token), trial.feed(span)]
-            matches = all(torch.allclose(g, e, atol=1e-4) for g, e in zip(got, expected)) and torch.allclose(
-                trial.logits, reference.logits, atol=1e-4
-            )
+            got = [(trial.feed(ids).clone(), trial.logits.clone()) for ids in feeds]
         except Exception as exc:  # no C++ compiler, an unsupported backend, an inductor bug: decode eagerly
             self.step = self.cached_step
             while exc.__cause__ is not None:  # dynamo wraps the backend's error, which names the problem
@@ -224,11 +242,13 @@ class Decoder:
             log.warning("torch.compile of the decode step failed, decoding eagerly: %s: %s", type(exc).__name__,
                         first_line)
             return
-        if not matches:
+        disagreement = step_disagreement(got, expected, self.bundle.dtype)
+        if disagreement is not None:
             self.step = self.cached_step
-            log.warning("the compiled decode step disagrees with the eager one beyond 1e-4; decoding eagerly")
+            log.warning("the compiled decode step disagrees with the eager one (%s); decoding eagerly", disagreement)
             return
-        log.info("decode step compiled and checked in %.1f s", time.perf_counter() - started)
+        log.info("decode step compiled%s and checked in %.1f s", " with CUDA graphs" if on_cuda else "",
+                 time.perf_counter() - started)
 
     @property
     def step_compiled(self) -> bool:
@@ -237,6 +257,35 @@ class Decoder:
     @torch.inference_mode()
     def decode(self, batch, settings: DecodeSettings, *, deadline: Optional[float] = None) -> DecodeOutput:
         return _Run(self, batch, settings, deadline).run()
+
+
+# How far the compiled step's states and logits may be from the eager step's (norm-wise relative error): a few units
+# of the weights' rounding (float32 eps 1.2e-7, float16 9.8e-4, bfloat16 7.8e-3), which reordered and fused
+# reductions accumulate over the layers. float32 keeps the margin of the former 1e-4 absolute check.
+STEP_RTOL = {torch.float32: 1e-4, torch.float16: 5e-3, torch.bfloat16: 4e-2}
+
+
+def step_disagreement(got, expected, dtype: torch.dtype) -> Optional[str]:
+    """None when the compiled step agrees with the eager one, else what differs.
+
+    ``got`` / ``expected``: per feed, (last-layer states [n, d], next-token logits [V]). They agree when every
+    state and logit row is within ``STEP_RTOL[dtype]`` (norm-wise) and every greedy token is the same, unless the
+    eager logits of the two tokens tie within that tolerance of the greedy logit (bf16 logits of a random model
+    often do; either token is then a greedy choice).
+    """
+    rtol = STEP_RTOL.get(dtype, STEP_RTOL[torch.bfloat16])
+    for index, ((hidden, logits), (hidden_ref, logits_ref)) in enumerate(zip(got, expected, strict=True)):
+        for what, value, reference in (("states", hidden, hidden_ref), ("logits", logits, logits_ref)):
+            if value.shape != reference.shape:
+                return f"feed {index}: {what} of shape {tuple(value.shape)}, expected {tuple(reference.shape)}"
+            error = float((value.double() - reference.double()).norm() / reference.double().norm().clamp_min(1e-30))
+            if not error <= rtol:  # also catches NaN
+                return f"feed {index}: {what} off by {error:.2e} (relative), more than {rtol:g} for {dtype}"
+        chosen, greedy = int(torch.argmax(logits)), int(torch.argmax(logits_ref))
+        margin = float(logits_ref[greedy] - logits_ref[chosen])
+        if chosen != greedy and margin > rtol * abs(float(logits_ref[greedy])):
+            return f"feed {index}: greedy token {chosen}, eager {greedy} ({margin:.3g} higher)"
+    return None
 
 
 class CachedSequence:
