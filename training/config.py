@@ -51,8 +51,8 @@ class OptimSettings(_Section):
     beta1: float = Field(0.9, ge=0, lt=1)
     beta2: float = Field(0.999, ge=0, lt=1)
     warmup_ratio: float = Field(0.08, ge=0, le=1)
-    batch_size: int = Field(4, ge=1)  # per device
-    grad_accum: int = Field(16, ge=1)
+    batch_size: int = Field(4, ge=1)  # examples per micro-batch (per process and forward)
+    grad_accum: int = Field(16, ge=1)  # micro-batches per optimizer step, shared out among the processes
     epochs: float = Field(1.0, gt=0)
     max_steps: Optional[int] = Field(None, ge=1)  # optimizer steps; replaces the epoch count when set
     max_grad_norm: Optional[float] = Field(1.0, gt=0)

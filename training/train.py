@@ -11,8 +11,13 @@ Run folder (``out``)::
     run/stages/<i>-<name>/     each finished stage, itself a servable checkpoint (renamed into place when complete)
     run/stages/<i>-<name>.resume/step-<n>/   the newest resumable state of an unfinished stage
 
-Multi-GPU: ``accelerate launch -m training curriculum --config ...``; each process takes its own slice of every
-micro-batch of examples, gradients are averaged across processes once per optimizer step.
+Several processes (GPUs, machines): ``torchrun --nproc-per-node N -m training curriculum --config ...`` (or
+``accelerate launch``) trains data-parallel with the same global batch (``batch_size x grad_accum``) and the same
+micro-batches as one process: the ``grad_accum`` micro-batches of an optimizer step are shared out among the
+processes (``grad_accum`` must be a multiple of their number), each weighs its losses by world / grad_accum, and
+DDP's average of the gradients is then exactly one process's sum over all of them. The loss trajectory is one
+process's up to float rounding (tests/test_training_ddp.py: 2 processes on gloo within 1e-5), and a run resumes
+under any number of processes.
 """
 
 from __future__ import annotations
@@ -112,6 +117,12 @@ def run_curriculum(
     if config.torch_threads is not None:
         torch.set_num_threads(config.torch_threads)
     accelerator = Accelerator(cpu=resolve_device(config.device).type == "cpu")
+    if config.optim.grad_accum % accelerator.num_processes:
+        raise TrainingError(
+            f"optim.grad_accum ({config.optim.grad_accum}) must be a multiple of the number of processes "
+            f"({accelerator.num_processes}): each optimizer step's micro-batches are shared out among them, so that "
+            "the global batch stays batch_size x grad_accum"
+        )
     layout = RunLayout(config.out_dir)
     stages = [(i, s) for i, s in enumerate(config.stages, start=1) if s.enabled and i not in set(skip_stages)]
     if not stages:
@@ -120,8 +131,8 @@ def run_curriculum(
         known = ", ".join(f"{i} ({s.name})" for i, s in stages)
         raise TrainingError(f"--stage {only_stage} is not an enabled stage; enabled: {known}")
 
+    _check_or_write_run_config(layout, config, write=accelerator.is_main_process)  # every process fails alike
     if accelerator.is_main_process:
-        _check_or_write_run_config(layout, config)
         _remove_leftovers(layout, [(i, s) for i, s in enumerate(config.stages, start=1)])
     base = resolve_base(config.base_model, config.num_latent_tokens)
     if accelerator.is_main_process:
@@ -210,7 +221,8 @@ def train_stage(
         parameters, lr=config.stage_lr(stage), betas=(optim.beta1, optim.beta2), weight_decay=optim.weight_decay
     )
     world = accelerator.num_processes
-    examples_per_step = optim.batch_size * optim.grad_accum * world
+    local_accum = optim.grad_accum // world  # this process's micro-batches of each optimizer step
+    examples_per_step = optim.batch_size * optim.grad_accum
     total_steps = config.stage_max_steps(stage) or math.ceil(config.stage_epochs(stage) * len(examples) / examples_per_step)
     scheduler = get_cosine_schedule_with_warmup(optimizer, math.ceil(optim.warmup_ratio * total_steps), total_steps)
 
@@ -233,11 +245,11 @@ def train_stage(
     schedule = micro_batch_schedule(
         len(examples), batch_size=optim.batch_size, world=world, rank=accelerator.process_index,
         seed=config.seed + 1000 * index, count=total_steps * optim.grad_accum,
-    )
+    )  # local_accum per step
     if config.num_workers:
         os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")  # the workers are forked after the tokenizer ran
     loader = DataLoader(
-        MicroBatches(examples, schedule[step * optim.grad_accum :]),
+        MicroBatches(examples, schedule[step * local_accum :]),
         batch_size=None, collate_fn=collator, num_workers=config.num_workers,
     )
     batches = iter(loader)
@@ -248,13 +260,15 @@ def train_stage(
         while step < total_steps:
             started = time.perf_counter()
             sums = torch.zeros(len(COMPONENTS) + 2, device=device)  # components, tokens, supervised tokens
-            for micro in range(optim.grad_accum):
+            for micro in range(local_accum):
                 batch = _to_device(next(batches), device)
-                last = micro == optim.grad_accum - 1
+                last = micro == local_accum - 1
                 with nullcontext() if last else accelerator.no_sync(module):  # gradients are reduced once a step
                     parts = module(batch, inject=stage.inject_targets, align=trains_f_phi)
                     loss = parts["ce_plan"] + stage.lambda_trace * parts["ce_trace"] + stage.lambda_vis * parts["l_vis"]
-                    accelerator.backward(loss / optim.grad_accum)
+                    # DDP averages over the processes: scaled by world, the step's gradient is the sum over all
+                    # grad_accum micro-batches of loss / grad_accum, as in one process.
+                    accelerator.backward(loss * (world / optim.grad_accum))
                 sums[: len(COMPONENTS)] += torch.stack([parts[c].detach().float() for c in COMPONENTS]) / optim.grad_accum
                 sums[-2] += batch["attention_mask"].sum()
                 sums[-1] += (batch["labels"] != -100).sum()
@@ -267,7 +281,7 @@ def train_stage(
             optimizer.zero_grad(set_to_none=True)
             step += 1
 
-            means = accelerator.reduce(sums[: len(COMPONENTS)], "mean")
+            means = accelerator.reduce(sums[: len(COMPONENTS)], "sum")  # each process summed its share / grad_accum
             tokens = accelerator.reduce(sums[len(COMPONENTS) :], "sum")
             elapsed = time.perf_counter() - started
             values = dict(zip(COMPONENTS, means.tolist()))
@@ -338,24 +352,24 @@ class MicroBatches(Dataset):
 
 
 def micro_batch_schedule(n: int, *, batch_size: int, world: int, rank: int, seed: int, count: int) -> list[list[int]]:
-    """This process's first ``count`` micro-batches of example indices.
+    """This process's share of the first ``count`` micro-batches of example indices: micro-batch i goes to process
+    i mod world.
 
     The examples are one endless stream of epochs, each a fresh seeded permutation; every micro-batch takes the next
-    batch_size x world of them and this process its own slice. Deterministic, so a resumed stage sees exactly the
-    batches the interrupted one would have.
+    batch_size of them, whatever the number of processes. Deterministic, so a resumed stage sees exactly the batches
+    the interrupted one would have, under any number of processes.
     """
     out: list[list[int]] = []
     stream: list[int] = []
     epoch = 0
-    take = batch_size * world
-    while len(out) < count:
-        while len(stream) < take:
+    for _ in range(count):
+        while len(stream) < batch_size:
             generator = torch.Generator().manual_seed(seed * 100_003 + epoch)
             stream += torch.randperm(n, generator=generator).tolist()
             epoch += 1
-        chunk, stream = stream[:take], stream[take:]
-        out.append(chunk[rank * batch_size : (rank + 1) * batch_size])
-    return out
+        out.append(stream[:batch_size])
+        stream = stream[batch_size:]
+    return out[rank::world]
 
 
 class StopRequest:
@@ -418,8 +432,9 @@ def _remove_leftovers(layout: RunLayout, stages) -> None:
             shutil.rmtree(layout.resume_dir(index, stage), ignore_errors=True)
 
 
-def _check_or_write_run_config(layout: RunLayout, config: TrainConfig) -> None:
-    """A run folder belongs to one config: resuming with other settings would mix two runs in one checkpoint."""
+def _check_or_write_run_config(layout: RunLayout, config: TrainConfig, *, write: bool = True) -> None:
+    """A run folder belongs to one config: resuming with other settings would mix two runs in one checkpoint.
+    ``write``: record the config when the folder has none (the main process)."""
     current = config.model_dump(mode="json")
     if layout.config_file.is_file():
         started = json.loads(layout.config_file.read_text())
@@ -430,6 +445,8 @@ def _check_or_write_run_config(layout: RunLayout, config: TrainConfig) -> None:
                 f"{layout.out} holds a run started with other settings ({', '.join(changed)} differ); resume it with "
                 "the same config, or give another --out"
             )
+        return
+    if not write:
         return
     layout.run.mkdir(parents=True, exist_ok=True)
     tmp = layout.config_file.with_name(".config.json.tmp")
