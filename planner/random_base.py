@@ -125,12 +125,13 @@ def _shards(entries: list[_Entry], shard_bytes: int) -> list[list[_Entry]]:
 
 
 @torch.no_grad()
-def _materialise(entry: _Entry, dtype: torch.dtype) -> dict[str, torch.Tensor]:
-    """The entry's weights, initialised (fp32) and cast; the module goes back to the meta device."""
+def _materialise(entry: _Entry, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
+    """The entry's weights, initialised (fp32, on ``device``), cast and on the cpu; the module goes back to meta."""
     module = entry.module
     for attr, tensor in [*module._parameters.items(), *module._buffers.items()]:
         if tensor is not None and any(attr == a for _, a in entry.names):
-            real = torch.empty(tensor.shape, dtype=torch.float32 if tensor.is_floating_point() else tensor.dtype)
+            real = torch.empty(tensor.shape, dtype=torch.float32 if tensor.is_floating_point() else tensor.dtype,
+                               device=device)
             if isinstance(tensor, nn.Parameter):
                 module._parameters[attr] = nn.Parameter(real, requires_grad=False)
             else:
@@ -139,7 +140,7 @@ def _materialise(entry: _Entry, dtype: torch.dtype) -> dict[str, torch.Tensor]:
     out = {}
     for name, attr in entry.names:
         tensor = module._parameters[attr] if attr in module._parameters else module._buffers[attr]
-        out[name] = (tensor.to(dtype) if tensor.is_floating_point() else tensor).contiguous()
+        out[name] = (tensor.to(dtype) if tensor.is_floating_point() else tensor).to("cpu").contiguous()
     module.to_empty(device="meta", recurse=False)
     return out
 
@@ -154,13 +155,15 @@ def write_random_base(
     image_size: Optional[int] = None,
     seed: int = 0,
     shard_bytes: int = SHARD_BYTES,
+    init_device: str | torch.device = "cpu",
     overwrite: bool = False,
     log=print,
 ) -> Path:
     """Write a Qwen3-VL model folder with random weights to ``out_dir`` (see the module docstring); returns it.
 
     ``model_config``: a folder or file with a published ``config.json`` (default: the 8B's) or a config;
-    ``image_size``: resize every image to that square instead of Qwen3-VL's dynamic resolution.
+    ``image_size``: resize every image to that square instead of Qwen3-VL's dynamic resolution; ``init_device``:
+    where the random values are drawn (a GPU draws the 8B's in seconds, a CPU core in minutes).
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
@@ -187,7 +190,7 @@ def write_random_base(
             name = f"model-{index:05d}-of-{len(shards):05d}.safetensors"
             tensors: dict[str, torch.Tensor] = {}
             for entry in shard:
-                tensors.update(_materialise(entry, dtype))
+                tensors.update(_materialise(entry, dtype, torch.device(init_device)))
             save_file(tensors, str(tmp / name), metadata={"format": "pt"})
             weight_map.update(dict.fromkeys(tensors, name))
             log(f"wrote {name} ({sum(t.nbytes for t in tensors.values()) / 2**30:.2f} GiB, "

@@ -2,7 +2,7 @@
 
     python -m training curriculum --config configs/tiny.toml
     python -m training curriculum --config configs/tiny.toml --stage 2 --data data/tiny-always --max-steps 5
-    accelerate launch -m training curriculum --config configs/qwen3-vl-8b.toml      (several GPUs)
+    torchrun --nproc-per-node 8 -m training curriculum --config configs/qwen3-vl-8b.toml   (several GPUs)
     python -m training targets --config configs/qwen3-vl-8b.toml                    (encode Z_gt only)
 
 Exit codes: 0 done (or stages left for a later --stage), 2 a config, dataset or base model that cannot be used,
