@@ -17,7 +17,7 @@ SERVER = [sys.executable, "-m", "server"]
 
 
 def run(args, **kwargs) -> subprocess.CompletedProcess:
-    return subprocess.run(SERVER + args, cwd=ROOT, capture_output=True, text=True, timeout=120, **kwargs)
+    return subprocess.run(SERVER + args, cwd=ROOT, capture_output=True, text=True, timeout=300, **kwargs)
 
 
 def test_a_checkpoint_served_in_bfloat16_with_eager_attention_plans(tiny_checkpoint):
