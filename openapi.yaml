@@ -20,6 +20,18 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/HealthResponse'
+        '500':
+          description: 'error codes: internal_error'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: 'error codes: queue_full, not_ready, shutting_down'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
       security: []
   /ready:
     get:
@@ -41,8 +53,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '500':
+          description: 'error codes: internal_error'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: 'error codes: queue_full, not_ready'
+          description: 'error codes: queue_full, not_ready, shutting_down'
           content:
             application/json:
               schema:
@@ -67,8 +85,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '500':
+          description: 'error codes: internal_error'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: 'error codes: queue_full, not_ready'
+          description: 'error codes: queue_full, not_ready, shutting_down'
           content:
             application/json:
               schema:
@@ -93,6 +117,18 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '500':
+          description: 'error codes: internal_error'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: 'error codes: queue_full, not_ready, shutting_down'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
   /metrics:
     get:
       tags:
@@ -106,6 +142,18 @@ paths:
           description: Successful Response
         '401':
           description: 'error codes: unauthorized'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '500':
+          description: 'error codes: internal_error'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '503':
+          description: 'error codes: queue_full, not_ready, shutting_down'
           content:
             application/json:
               schema:
@@ -150,6 +198,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '408':
+          description: 'error codes: header_timeout, body_timeout'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '413':
           description: 'error codes: body_too_large'
           content:
@@ -164,13 +218,19 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '422':
           description: 'error codes: invalid_request, unknown_field, missing_field,
-            unrecognized_prompt'
+            unrecognized_prompt, prompt_too_long'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '500':
+          description: 'error codes: internal_error'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: 'error codes: queue_full, not_ready'
+          description: 'error codes: queue_full, not_ready, shutting_down'
           content:
             application/json:
               schema:
@@ -201,8 +261,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '500':
+          description: 'error codes: internal_error'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: 'error codes: queue_full, not_ready'
+          description: 'error codes: queue_full, not_ready, shutting_down'
           content:
             application/json:
               schema:
@@ -247,6 +313,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '408':
+          description: 'error codes: header_timeout, body_timeout'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '413':
           description: 'error codes: body_too_large'
           content:
@@ -261,13 +333,19 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '422':
           description: 'error codes: invalid_request, unknown_field, missing_field,
-            unrecognized_prompt'
+            unrecognized_prompt, prompt_too_long'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '500':
+          description: 'error codes: internal_error'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
         '503':
-          description: 'error codes: queue_full, not_ready'
+          description: 'error codes: queue_full, not_ready, shutting_down'
           content:
             application/json:
               schema:
@@ -744,12 +822,15 @@ components:
           maximum: 2.0
           minimum: 0.0
           title: Temperature
+          description: '0: greedy. Any value > 0 is safe; a tiny one samples the argmax
+            (greedy).'
           default: 0.0
         top_p:
           type: number
           maximum: 1.0
           exclusiveMinimum: 0.0
           title: Top P
+          description: The nucleus always keeps the most likely token.
           default: 1.0
         seed:
           anyOf:
@@ -1071,6 +1152,7 @@ components:
     bearer:
       type: http
       scheme: bearer
-      description: Only when the server has an API key.
+      description: The server's API key (--api-key).
 security:
 - bearer: []
+- {}

@@ -43,11 +43,14 @@ h = head size, V = vocabulary rows.
 from __future__ import annotations
 
 import bisect
+import functools
 import logging
 import secrets
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Iterator, Optional
 from typing import Sequence
 
 import torch
@@ -235,8 +238,53 @@ class Decoder:
         return self.step != self.cached_step
 
     @torch.inference_mode()
-    def decode(self, batch, settings: DecodeSettings, *, deadline: Optional[float] = None) -> DecodeOutput:
-        return _Run(self, batch, settings, deadline).run()
+    def decode(
+        self,
+        batch,
+        settings: DecodeSettings,
+        *,
+        deadline: Optional[float] = None,
+        cancelled: Optional[threading.Event] = None,
+    ) -> DecodeOutput:
+        """``deadline`` / ``cancelled`` (``planner.interface.check_deadline``) are checked before every decode step and,
+        during the prefill, before every vision block and decoder layer (``checked_between_layers``)."""
+        return _Run(self, batch, settings, functools.partial(check_deadline, deadline, cancelled)).run()
+
+
+@contextmanager
+def checked_between_layers(model, check: Callable[[], None]) -> Iterator[None]:
+    """Run ``check`` before each vision block and decoder layer of ``model`` while the block is open, so that a long
+    prefill (it is one forward) stops at the next layer once the request's deadline passes or it is cancelled: the
+    exception ``check`` raises leaves the forward, and the half-filled cache is dropped with the request.
+
+    Hooks rather than a chunked prefill: the prefill stays the model's own forward (M-RoPE grid positions, DeepStack),
+    and a stop costs at most one layer's share of it (1/36 of a prefill on the 8B; 1/2 on the 2-layer tiny model).
+    They are removed before decoding, so a compiled step never sees them."""
+    layers = [*model.model.visual.blocks, *model.model.language_model.layers]
+    handles = [layer.register_forward_pre_hook(lambda module, args: check()) for layer in layers]
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
+def sampling_probabilities(logits: torch.Tensor, temperature: float, top_p: float) -> torch.Tensor:
+    """The distribution to sample from: softmax(logits / temperature) cut to the top_p nucleus. [V] float64.
+
+    Safe for every temperature > 0 and top_p > 0 a request may send (1e-300 included): in float64 the scalars stay
+    non-zero, the largest logit is subtracted first (it becomes 0 and every other one <= 0, so a tiny temperature
+    sends them to -inf, never to NaN) and the nucleus always keeps the most likely token. Such values sample the
+    argmax, i.e. they decode greedily.
+    """
+    scaled = (logits.double() - logits.max()) / temperature
+    probs = torch.softmax(scaled, dim=-1)
+    if top_p < 1.0:
+        sorted_probs, order = torch.sort(probs, descending=True)
+        keep = torch.cumsum(sorted_probs, dim=-1) - sorted_probs < top_p  # the nucleus
+        keep[0] = True
+        probs = torch.zeros_like(probs).scatter_(0, order[keep], sorted_probs[keep])
+    return probs
 
 
 class CachedSequence:
@@ -342,10 +390,10 @@ class CachedSequence:
 class _Run:
     """One request's decoding: sampling, the mode policy, the reasoning budget and the step tracking."""
 
-    def __init__(self, decoder: Decoder, batch, settings: DecodeSettings, deadline: Optional[float]):
+    def __init__(self, decoder: Decoder, batch, settings: DecodeSettings, check: Callable[[], None]):
         self.d = decoder
         self.settings = settings
-        self.deadline = deadline
+        self.check = check  # raises once the request's deadline passed or it was cancelled
         self.mode = settings.mode if decoder.style == "apivot" else "never"
         self.span_len = decoder.k + 2
         self.forced_span_len = len(decoder.space_ids) + self.span_len  # an inserted thought with its space
@@ -374,8 +422,9 @@ class _Run:
 
         started = time.perf_counter()
         capacity = settings.max_new_tokens + self.forced_span_len + 8
-        check_deadline(deadline)
-        self.seq = CachedSequence(decoder, batch, capacity)
+        check()
+        with checked_between_layers(decoder.model, check):
+            self.seq = CachedSequence(decoder, batch, capacity)
         self.prefill_ms = (time.perf_counter() - started) * 1e3
 
     # ---- state ---------------------------------------------------------------------------------------------------
@@ -471,18 +520,14 @@ class _Run:
         logits.index_fill_(0, self.d.blocked_mask(frozenset(blocked)), float("-inf"))
         if self.settings.temperature <= 0:
             return int(torch.argmax(logits))
-        probs = torch.softmax(logits / self.settings.temperature, dim=-1)
-        if self.settings.top_p < 1.0:
-            sorted_probs, order = torch.sort(probs, descending=True)
-            keep = torch.cumsum(sorted_probs, dim=-1) - sorted_probs < self.settings.top_p  # the nucleus, >= 1 token
-            probs = torch.zeros_like(probs).scatter_(0, order[keep], sorted_probs[keep])
+        probs = sampling_probabilities(logits, self.settings.temperature, self.settings.top_p)
         return int(torch.multinomial(probs, 1, generator=self.generator))
 
     # ---- the loop ------------------------------------------------------------------------------------------------
     def run(self) -> DecodeOutput:
         started = time.perf_counter()
         while self.finish is None:
-            check_deadline(self.deadline)
+            self.check()
             if not self._fits(1):
                 self.finish = "length"
             elif self.in_reasoning and self._budget_spent():

@@ -6,6 +6,7 @@ a planner returns is already in the contract's wire types; the server adds only 
 
 from __future__ import annotations
 
+import threading
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -26,15 +27,22 @@ from apivot_client.models import (
 
 from .errors import PlanRequestError
 
-__all__ = ["DeadlineExceeded", "Planner", "PlanRequestError", "PlanResult", "check_deadline"]
+__all__ = ["Cancelled", "DeadlineExceeded", "Planner", "PlanRequestError", "PlanResult", "check_deadline"]
 
 
 class DeadlineExceeded(Exception):
     """The request's deadline passed before the planner finished; the server answers 504."""
 
 
-def check_deadline(deadline: Optional[float]) -> None:
-    """Raise DeadlineExceeded once time.monotonic() is past the deadline (None: no deadline)."""
+class Cancelled(Exception):
+    """The caller gave up on the call (its client went away, the server is shutting down); nobody reads a result."""
+
+
+def check_deadline(deadline: Optional[float], cancelled: Optional[threading.Event] = None) -> None:
+    """Raise Cancelled once ``cancelled`` is set, DeadlineExceeded once time.monotonic() is past the deadline (None:
+    no deadline). Planners call it between units of work, so a call the server abandons frees its worker there."""
+    if cancelled is not None and cancelled.is_set():
+        raise Cancelled()
     if deadline is not None and time.monotonic() > deadline:
         raise DeadlineExceeded()
 
@@ -72,5 +80,13 @@ class Planner(ABC):
         """Run once before /ready turns true (compile, allocate, touch weights)."""
 
     @abstractmethod
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
-        """Plan for one observation. Must be deterministic for a given request and seed."""
+    def plan(
+        self,
+        request: PlanRequest,
+        image: Image.Image,
+        *,
+        deadline: Optional[float] = None,
+        cancelled: Optional[threading.Event] = None,
+    ) -> PlanResult:
+        """Plan for one observation. Must be deterministic for a given request and seed. ``deadline`` (monotonic
+        seconds) and ``cancelled`` are checked with ``check_deadline`` between units of work."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 from typing import Any, Literal, Optional
 
@@ -17,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 MANIFEST_NAME = "planner.json"
 FORMAT = "apivot-planner/1"
+HASHES_NAME = "hashes.json"  # sha256 of every file the checkpoint loads, written when it is saved
 
 
 class ManifestError(ValueError):
@@ -90,15 +92,11 @@ def _hash_file(digest, path: Path) -> None:
         digest.update(fh.read(WINDOW))
 
 
-def content_hash(checkpoint_dir: str | Path) -> str:
-    """sha256 over the checkpoint's own files and, for a local base model, that folder's files too.
-
-    A hub base model contributes only its id, since its weights are not ours to hash; files over 256 MiB contribute
-    their size and first and last 8 MiB (see WHOLE_FILE_LIMIT).
-    """
-    root = Path(checkpoint_dir).resolve()
-    digest = hashlib.sha256()
+def _checkpoint_files(root: Path) -> tuple[list[tuple[Path, Path]], list[str]]:
+    """What a checkpoint loads: (folder, file) for its own files and those of a local base model / processor folder
+    (each file once; the hash manifest excluded), and the hub ids it names instead of a folder."""
     folders = [root]
+    hub_refs = []
     manifest = Manifest.load(root)
     for ref in (manifest.base_model, manifest.processor):
         if ref is None:
@@ -107,13 +105,79 @@ def content_hash(checkpoint_dir: str | Path) -> str:
         if resolved.exists() and resolved not in folders:
             folders.append(resolved)
         elif not resolved.exists():
-            digest.update(f"hub:{ref}\n".encode())
+            hub_refs.append(ref)
     seen: set[Path] = set()
+    files = []
     for folder in folders:
         for path in sorted(p for p in folder.rglob("*") if p.is_file()):
-            if path.resolve() in seen:  # a base folder inside the checkpoint is hashed once
+            if path.resolve() in seen or path == root / HASHES_NAME:  # a base folder inside the checkpoint: once
                 continue
             seen.add(path.resolve())
-            digest.update(str(path.relative_to(folder)).encode() + b"\0")
-            _hash_file(digest, path)
+            files.append((folder, path))
+    return files, hub_refs
+
+
+def content_hash(checkpoint_dir: str | Path) -> str:
+    """sha256 over the checkpoint's own files and, for a local base model, that folder's files too.
+
+    A hub base model contributes only its id, since its weights are not ours to hash; files over 256 MiB contribute
+    their size and first and last 8 MiB (see WHOLE_FILE_LIMIT).
+    """
+    root = Path(checkpoint_dir).resolve()
+    digest = hashlib.sha256()
+    files, hub_refs = _checkpoint_files(root)
+    for ref in hub_refs:
+        digest.update(f"hub:{ref}\n".encode())
+    for folder, path in files:
+        digest.update(str(path.relative_to(folder)).encode() + b"\0")
+        _hash_file(digest, path)
     return digest.hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The hash manifest: every file's full sha256, written at save time, checked at load time when asked for.
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _file_hashes(root: Path) -> dict[str, str]:
+    """sha256 of every file the checkpoint loads, keyed by its path relative to the checkpoint folder."""
+    files, _ = _checkpoint_files(root)
+    return {Path(os.path.relpath(path, root)).as_posix(): _sha256(path) for _, path in files}
+
+
+def write_hashes(checkpoint_dir: str | Path) -> Path:
+    """Write ``hashes.json`` (sha256 of every file the checkpoint loads, its local base model's included) once the
+    checkpoint's files are complete; every code path that saves a checkpoint calls it last."""
+    root = Path(checkpoint_dir).resolve()
+    path = root / HASHES_NAME
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"algorithm": "sha256", "files": _file_hashes(root)}, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def verify_hashes(checkpoint_dir: str | Path) -> None:
+    """Check every file the checkpoint loads against ``hashes.json``; ManifestError naming each file that differs,
+    is missing or is not listed."""
+    root = Path(checkpoint_dir).resolve()
+    path = root / HASHES_NAME
+    try:
+        expected = json.loads(path.read_text())["files"]
+    except FileNotFoundError:
+        raise ManifestError(f"{root}: no {HASHES_NAME} to verify against (checkpoints saved by this code write one)")
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ManifestError(f"{path}: unreadable hash manifest ({exc})") from exc
+    actual = _file_hashes(root)
+    problems = [f"{name}: contents differ from when it was saved" for name in sorted(expected.keys() & actual.keys())
+                if expected[name] != actual[name]]
+    problems += [f"{name}: missing" for name in sorted(expected.keys() - actual.keys())]
+    problems += [f"{name}: not in {HASHES_NAME}" for name in sorted(actual.keys() - expected.keys())]
+    if problems:
+        raise ManifestError(f"{root}: checkpoint files fail verification: " + "; ".join(problems))

@@ -6,6 +6,7 @@ first item; ``planner.decoding`` writes the trace; ``planner.grammar`` parses it
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 from typing import Optional
@@ -16,8 +17,9 @@ from PIL import Image
 from apivot_client.models import PRIMITIVE_OPS, PlannerInfo, PlanRequest, SceneObject, Usage
 
 from .decoding import DecodeOutput, DecodeSettings, Decoder
+from .errors import PromptTooLong
 from .grammar import parse_output
-from .interface import Planner, PlanResult
+from .interface import Planner, PlanResult, check_deadline
 from .latent import encode_latent
 from .manifest import Manifest, content_hash
 from .modeling import PlannerModel, load_planner_model
@@ -28,9 +30,17 @@ class ModelPlanner(Planner):
     kind = "model"
 
     def __init__(
-        self, name: str, checkpoint_dir: Path, manifest: Manifest, bundle: PlannerModel, *, compile_decode: bool = False
+        self,
+        name: str,
+        checkpoint_dir: Path,
+        manifest: Manifest,
+        bundle: PlannerModel,
+        *,
+        compile_decode: bool = False,
+        max_prompt_tokens: Optional[int] = None,
     ):
         self.name = name
+        self.max_prompt_tokens = max_prompt_tokens
         self.checkpoint_dir = checkpoint_dir
         self.manifest = manifest
         self.bundle = bundle
@@ -57,15 +67,23 @@ class ModelPlanner(Planner):
         dtype: Optional[torch.dtype] = None,
         allow_download: bool = False,
         compile_decode: bool = False,
+        max_prompt_tokens: Optional[int] = None,
     ) -> "ModelPlanner":
         """Load a model checkpoint; nothing is downloaded unless ``allow_download``. ``compile_decode``: compile the
-        decode step at ``warmup`` (see ``planner.decoding``)."""
+        decode step at ``warmup`` (see ``planner.decoding``); ``max_prompt_tokens``: see ``prompt_token_limit``."""
         checkpoint_dir = Path(checkpoint_dir)
         manifest = manifest or Manifest.load(checkpoint_dir)
         bundle = load_planner_model(
             checkpoint_dir, manifest, device=device, dtype=dtype, allow_download=allow_download
         )
-        return cls(name or manifest.name, checkpoint_dir, manifest, bundle, compile_decode=compile_decode)
+        return cls(
+            name or manifest.name,
+            checkpoint_dir,
+            manifest,
+            bundle,
+            compile_decode=compile_decode,
+            max_prompt_tokens=max_prompt_tokens,
+        )
 
     def info(self) -> PlannerInfo:
         return self._info
@@ -92,11 +110,36 @@ class ModelPlanner(Planner):
             actions=request.actions,
         )
 
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
+    @property
+    def context_tokens(self) -> int:
+        return self.bundle.model.config.text_config.max_position_embeddings
+
+    def prompt_token_limit(self, request: PlanRequest) -> int:
+        """The most prompt tokens (image tokens included) a request may bring: ``max_prompt_tokens`` when set, else
+        the model's context less the request's generation budget (``max_new_tokens``)."""
+        if self.max_prompt_tokens is not None:
+            return self.max_prompt_tokens
+        return self.context_tokens - request.max_new_tokens
+
+    def plan(
+        self,
+        request: PlanRequest,
+        image: Image.Image,
+        *,
+        deadline: Optional[float] = None,
+        cancelled: Optional[threading.Event] = None,
+    ) -> PlanResult:
         started = time.perf_counter()
         batch = self.decoder.encode_prompt(image, self.prompt(request))
         preprocess_ms = (time.perf_counter() - started) * 1e3
-        out = self.decoder.decode(batch, settings_for(request), deadline=deadline)
+        check_deadline(deadline, cancelled)
+        prompt_tokens, limit = int(batch["input_ids"].shape[1]), self.prompt_token_limit(request)
+        if prompt_tokens > limit:  # before the prefill: its cost grows with the square of the length
+            raise PromptTooLong(
+                f"the prompt is {prompt_tokens} tokens (image included), over this planner's limit of {limit}; "
+                "send fewer or shorter constraints and objects, or a smaller max_new_tokens"
+            )
+        out = self.decoder.decode(batch, settings_for(request), deadline=deadline, cancelled=cancelled)
         return self._result(request, out, preprocess_ms)
 
     def _result(self, request: PlanRequest, out: DecodeOutput, preprocess_ms: float) -> PlanResult:

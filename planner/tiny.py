@@ -33,7 +33,7 @@ from apivot_client.models import Action, SceneObject
 
 from .grammar import ReferenceStep, render_trace
 from .latent import ProjectionHead, ProjectionHeadConfig, save_projection_head
-from .manifest import Manifest, VisualThoughtTokens
+from .manifest import Manifest, VisualThoughtTokens, write_hashes
 from .modeling import ImageTextProcessor, init_visual_thought_rows, visual_thought_token_ids
 from .prompts import build_prompt
 from .task_language import Fact, Goal
@@ -332,6 +332,7 @@ def _write_checkpoint(root: Path, spec: TinySpec, seed: int, corpus: Optional[Se
         prompt_style=spec.prompt_style,  # type: ignore[arg-type]
         notes=spec.notes,
     ).save(root)
+    write_hashes(root)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:

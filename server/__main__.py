@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-import uvicorn
 import yaml
 
-from .app import create_app
+from .app import create_app, openapi_schema
 from .config import API_KEY_ENV, CheckpointSpec, ServerConfig
+from .serving import build_server
 
 DEFAULTS = ServerConfig()
 cli = typer.Typer(add_completion=False, no_args_is_help=False, help=__doc__)
@@ -45,6 +45,24 @@ def serve(
         help="Compile model planners' decode step (one token, one visual thought) with torch.compile at warm-up (slower start, faster "
         "decoding; on a CPU it needs a C++ compiler, and without one the step stays eager).",
     ),
+    max_prompt_tokens: Optional[int] = typer.Option(
+        DEFAULTS.max_prompt_tokens,
+        help="Model planners: prompt tokens a request may bring, image included (422 prompt_too_long beyond, before "
+        "any forward). Default: the model's context less the request's max_new_tokens.",
+    ),
+    decode_workers: int = typer.Option(DEFAULTS.decode_workers, help="Images decoded at once (after admission)."),
+    header_timeout_s: float = typer.Option(DEFAULTS.header_timeout_s, help="Seconds a request's headers may take (408)."),
+    body_timeout_s: float = typer.Option(DEFAULTS.body_timeout_s, help="Seconds its body may take after them (408)."),
+    keep_alive_s: float = typer.Option(DEFAULTS.keep_alive_s, help="Seconds an idle kept-alive connection stays open."),
+    max_connections: int = typer.Option(DEFAULTS.max_connections, help="Open connections (503 beyond, uvicorn's)."),
+    shutdown_grace_s: float = typer.Option(
+        DEFAULTS.shutdown_grace_s,
+        help="On SIGTERM/SIGINT: seconds admitted calls get to finish; those left get 503 shutting_down.",
+    ),
+    verify_checkpoints: bool = typer.Option(
+        DEFAULTS.verify_checkpoints,
+        help="Check every checkpoint's files against the hash manifest written when it was saved (slower start).",
+    ),
 ) -> None:
     if ctx.invoked_subcommand is not None:
         return
@@ -63,6 +81,14 @@ def serve(
         log_level=log_level,
         torch_threads=torch_threads,
         compile_decode=compile_decode,
+        max_prompt_tokens=max_prompt_tokens,
+        decode_workers=decode_workers,
+        header_timeout_s=header_timeout_s,
+        body_timeout_s=body_timeout_s,
+        keep_alive_s=keep_alive_s,
+        max_connections=max_connections,
+        shutdown_grace_s=shutdown_grace_s,
+        verify_checkpoints=verify_checkpoints,
     )
     try:
         app = create_app(config)
@@ -70,7 +96,7 @@ def serve(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=5))
+    server = build_server(app, config)
     service = app.state.service
 
     def stop(message: str) -> None:
@@ -78,7 +104,7 @@ def serve(
         server.should_exit = True
 
     service.on_load_failure = stop
-    server.run()
+    server.run()  # after a drain uvicorn re-raises the SIGTERM / SIGINT it caught: status 143 / 130 in a shell
     if service.load_error is not None or not server.started:
         raise typer.Exit(1)
 
@@ -91,7 +117,8 @@ def openapi(out: Path = typer.Option(Path("openapi.yaml"), help="Where to write 
 
 
 def openapi_yaml() -> str:
-    return yaml.safe_dump(create_app().openapi(), sort_keys=False, allow_unicode=True)
+    """The schema of both modes: the bearer key is optional (a server's own /openapi.json states its mode)."""
+    return yaml.safe_dump(openapi_schema(create_app(), "either"), sort_keys=False, allow_unicode=True)
 
 
 if __name__ == "__main__":

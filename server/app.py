@@ -6,10 +6,10 @@ import functools
 import importlib.metadata
 import platform
 from contextlib import asynccontextmanager
-from typing import Optional
+from typing import Literal, Optional
 
 import anyio
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import Response
 from pydantic import BaseModel
@@ -18,8 +18,8 @@ from starlette.types import Scope
 from apivot_client.models import SCHEMA_VERSION, PlannersResponse, PlanRequest, PlanResponse
 
 from .config import ServerConfig
-from .errors import error_responses, install_error_handlers
-from .guard import OPEN_PATHS, Guard, request_state
+from .errors import error_responses, install_error_handlers, require_json
+from .guard import OPEN_PATHS, Guard, disconnected, request_state
 from .metrics import ServiceMetrics
 from .openai_compat import router as openai_router
 from .service import PlannerService
@@ -84,7 +84,7 @@ def create_app(config: Optional[ServerConfig] = None) -> FastAPI:
     app.state.metrics = metrics
     install_error_handlers(app)
 
-    @app.get("/health", response_model=HealthResponse, tags=["ops"])
+    @app.get("/health", response_model=HealthResponse, responses=error_responses(), tags=["ops"])
     async def health() -> HealthResponse:
         """Alive (answers while planners load). Never needs the API key."""
         return HealthResponse()
@@ -119,7 +119,8 @@ def create_app(config: Optional[ServerConfig] = None) -> FastAPI:
     @app.post(
         "/plan",
         response_model=PlanResponse,
-        responses=error_responses(400, 401, 404, 413, 415, 422, 503, 504),
+        responses=error_responses(400, 401, 404, 408, 413, 415, 422, 503, 504),
+        dependencies=[Depends(require_json)],
         tags=["plan"],
     )
     async def plan(body: PlanRequest, request: Request) -> PlanResponse:
@@ -128,10 +129,10 @@ def create_app(config: Optional[ServerConfig] = None) -> FastAPI:
         if body.request_id is not None:
             state["request_id"] = body.request_id
         state["planner"] = body.planner or (service.default_planner if service.workers else None)
-        return await service.plan(body, state["request_id"])
+        return await service.plan(body, state["request_id"], functools.partial(disconnected, request.receive))
 
     app.include_router(openai_router)
-    app.openapi = functools.partial(_openapi_with_bearer, app)
+    app.openapi = functools.partial(openapi_schema, app, "required" if config.api_key else "none")
 
     known_paths = set(app.openapi()["paths"])
 
@@ -140,20 +141,38 @@ def create_app(config: Optional[ServerConfig] = None) -> FastAPI:
         planner = request_state(scope).get("planner") or ""
         metrics.requests.labels(route, planner if planner in service.workers else "", str(status)).inc()
 
-    app.add_middleware(Guard, api_key=config.api_key, max_body_bytes=config.max_body_bytes, on_response=count_response)
+    app.add_middleware(
+        Guard,
+        api_key=config.api_key,
+        max_body_bytes=config.max_body_bytes,
+        body_timeout_s=config.body_timeout_s,
+        on_response=count_response,
+    )
     return app
 
 
-def _openapi_with_bearer(app: FastAPI) -> dict:
-    """The generated schema plus the optional bearer key (every route but the open ones)."""
-    if app.openapi_schema is None:
-        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+AuthMode = Literal["required", "none", "either"]
+
+
+def openapi_schema(app: FastAPI, auth: AuthMode) -> dict:
+    """The generated schema with the security of the server's mode: ``required`` (it has an API key: bearer on
+    every route but the open ones, 401 documented), ``none`` (no key: no security, no 401), or ``either`` (the
+    committed openapi.yaml, which describes both: the bearer requirement is optional)."""
+    if app.openapi_schema is not None and auth != "either":
+        return app.openapi_schema
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    if auth == "none":
+        for operations in schema["paths"].values():
+            for operation in operations.values():
+                operation["responses"].pop("401", None)
+    else:
         schema.setdefault("components", {})["securitySchemes"] = {
-            "bearer": {"type": "http", "scheme": "bearer", "description": "Only when the server has an API key."}
+            "bearer": {"type": "http", "scheme": "bearer", "description": "The server's API key (--api-key)."}
         }
-        schema["security"] = [{"bearer": []}]
+        schema["security"] = [{"bearer": []}] if auth == "required" else [{"bearer": []}, {}]
         for path in OPEN_PATHS:
             for operation in schema["paths"].get(path, {}).values():
                 operation["security"] = []
+    if auth != "either":
         app.openapi_schema = schema
-    return app.openapi_schema
+    return schema

@@ -10,10 +10,9 @@ import threading
 import time
 from typing import Optional
 
-import uvicorn
-
 from .app import create_app
 from .config import ServerConfig
+from .serving import DrainingServer, build_server
 
 
 class BackgroundServer:
@@ -22,7 +21,7 @@ class BackgroundServer:
         self.app = create_app(config)
         self.start_timeout_s = start_timeout_s
         self._socket: Optional[socket.socket] = None
-        self._server: Optional[uvicorn.Server] = None
+        self._server: Optional[DrainingServer] = None
         self._thread: Optional[threading.Thread] = None
 
     @property
@@ -37,9 +36,7 @@ class BackgroundServer:
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._socket.bind((self.config.host, 0))
-        self._server = uvicorn.Server(
-            uvicorn.Config(self.app, log_level="warning", timeout_graceful_shutdown=5, lifespan="on")
-        )
+        self._server = build_server(self.app, self.config, log_level="warning", lifespan="on")
         self._thread = threading.Thread(
             target=self._server.run, kwargs={"sockets": [self._socket]}, name="apivot-server", daemon=True
         )
@@ -52,10 +49,11 @@ class BackgroundServer:
         return self
 
     def stop(self) -> None:
+        """Shut down as SIGTERM does: drain (``shutdown_grace_s``), then stop."""
         if self._server is not None:
             self._server.should_exit = True
         if self._thread is not None:
-            self._thread.join(timeout=30)
+            self._thread.join(timeout=30 + self.config.shutdown_grace_s)
         if self._socket is not None:
             self._socket.close()
 

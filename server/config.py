@@ -44,6 +44,15 @@ class ServerConfig:
     log_level: str = "info"
     torch_threads: Optional[int] = None  # torch intra-op threads, set before planners load (None: torch's default)
     compile_decode: bool = False  # model planners compile their decode step (one token, one visual thought) at warm-up (torch.compile)
+    # Bounded work per request and per connection (docs/api.md, "Limits").
+    max_prompt_tokens: Optional[int] = None  # model planners: None = the model's context less the request's max_new_tokens
+    decode_workers: int = 2  # images decoded at once, all planners together (after admission)
+    header_timeout_s: float = 10.0  # a request's headers must arrive within this (408, connection closed)
+    body_timeout_s: float = 30.0  # ... and its body within this after them (408)
+    keep_alive_s: float = 5.0  # an idle kept-alive connection is closed after this
+    max_connections: int = 256  # open connections (uvicorn's limit_concurrency: a plain-text 503 beyond it)
+    shutdown_grace_s: float = 10.0  # on SIGTERM: time admitted calls get to finish; the rest get 503 shutting_down
+    verify_checkpoints: bool = False  # check weight files against the hash manifest written at save time
 
     def validate(self) -> None:
         limits = {
@@ -51,20 +60,50 @@ class ServerConfig:
             "max_image_bytes": self.max_image_bytes,
             "max_image_pixels": self.max_image_pixels,
             "queue_size": self.queue_size,
+            "decode_workers": self.decode_workers,
+            "max_connections": self.max_connections,
         }
         for name, value in limits.items():
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
         if self.torch_threads is not None and self.torch_threads < 1:
             raise ValueError(f"torch_threads must be >= 1, got {self.torch_threads}")
-        if not self.request_timeout_s > 0:
-            raise ValueError(f"request_timeout_s must be > 0, got {self.request_timeout_s}")
+        if self.max_prompt_tokens is not None and self.max_prompt_tokens < 1:
+            raise ValueError(f"max_prompt_tokens must be >= 1, got {self.max_prompt_tokens}")
+        durations = {
+            "request_timeout_s": self.request_timeout_s,
+            "header_timeout_s": self.header_timeout_s,
+            "body_timeout_s": self.body_timeout_s,
+            "keep_alive_s": self.keep_alive_s,
+        }
+        for name, value in durations.items():
+            if not 0 < value < float("inf"):
+                raise ValueError(f"{name} must be a number of seconds > 0, got {value}")
+        if not 0 <= self.shutdown_grace_s < float("inf"):
+            raise ValueError(f"shutdown_grace_s must be a number of seconds >= 0, got {self.shutdown_grace_s}")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port must be in [0, 65535], got {self.port}")
-        if self.api_key is not None and not self.api_key.strip():
-            raise ValueError("api_key must not be empty")
+        if self.api_key is not None:
+            check_api_key(self.api_key)
         # Cheap checks of every checkpoint before anything loads: a manifest that reads, and unique planner names.
         names = [spec.name or Manifest.load(spec.path).name for spec in self.checkpoints]
         repeated = sorted({n for n in names if names.count(n) > 1})
         if repeated:
             raise ValueError(f"planner name(s) {', '.join(repeated)} given twice; name them with NAME=DIR")
+
+
+# A bearer token as RFC 6750 allows it, but any printable ASCII but the space: what a client can send in a header.
+_API_KEY = re.compile(r"^[\x21-\x7e]+$")
+
+
+def check_api_key(key: str) -> None:
+    """Refuse a key no client could ever match (the key itself is never echoed: it is a secret)."""
+    if not key.strip():
+        raise ValueError("api_key must not be empty")
+    if key != key.strip():
+        raise ValueError("api_key has leading or trailing whitespace; a bearer token cannot carry it")
+    for position, char in enumerate(key, start=1):
+        if not _API_KEY.match(char):
+            kind = "whitespace" if char.isspace() else ("a control character" if ord(char) < 32 or ord(char) == 127
+                                                       else "not ASCII")
+            raise ValueError(f"api_key character {position} is {kind} (U+{ord(char):04X}); use printable ASCII only")

@@ -24,10 +24,11 @@ ERROR_CODES: dict[int, tuple[str, ...]] = {
     401: ("unauthorized",),
     404: ("not_found", "unknown_planner"),
     405: ("method_not_allowed",),
+    408: ("header_timeout", "body_timeout"),
     413: ("body_too_large",),
     415: ("unsupported_media_type",),
-    422: ("invalid_request", "unknown_field", "missing_field", "unrecognized_prompt"),
-    503: ("queue_full", "not_ready"),
+    422: ("invalid_request", "unknown_field", "missing_field", "unrecognized_prompt", "prompt_too_long"),
+    503: ("queue_full", "not_ready", "shutting_down"),
     504: ("deadline_exceeded",),
     500: ("internal_error",),
 }
@@ -90,6 +91,13 @@ def _is_json(content_type: Optional[str]) -> bool:
     return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
 
 
+def require_json(request: Request) -> None:
+    """Dependency of the routes that take a JSON body: any other Content-Type (or none) is a 415, even when the
+    bytes happen to parse as JSON (FastAPI would read them)."""
+    if not _is_json(request.headers.get("content-type")):
+        raise ApiError(415, "unsupported_media_type", "send the request body as JSON with Content-Type: application/json")
+
+
 def _request_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
     errors = list(exc.errors())
     first = errors[0] if errors else {"type": "", "loc": ()}
@@ -114,9 +122,13 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(Exception, _unexpected_error)
 
 
+# Any route may answer these: a bug (500, never an input), a server that is shutting down or at its connection cap.
+EVERY_ROUTE = (500, 503)
+
+
 def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses=`` entries for the given statuses, all with the error body."""
+    """OpenAPI ``responses=`` entries for the given statuses and ``EVERY_ROUTE``'s, all with the error body."""
     return {
         status: {"model": ErrorBody, "description": "error codes: " + ", ".join(ERROR_CODES[status])}
-        for status in statuses
+        for status in sorted({*statuses, *EVERY_ROUTE})
     }

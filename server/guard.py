@@ -1,12 +1,17 @@
-"""What every HTTP request passes before it reaches a route: its id, the API key, and the body-size limit.
+"""What every HTTP request passes before it reaches a route: its id, the API key, the body-size limit and the body
+read timeout.
 
 A pure ASGI middleware (no response buffering). The body limit checks the declared Content-Length first and then
-counts the streamed body, so a chunked upload cannot slip past it. Answers are the contract's JSON errors.
+counts the streamed body, so a chunked upload cannot slip past it; the whole body must arrive within
+``body_timeout_s`` of the request's headers (a ``Content-Length: 1000`` followed by 10 bytes is a 408, not a
+connection held open). Answers are the contract's JSON errors.
 """
 
 from __future__ import annotations
 
+import asyncio
 import hmac
+import time
 import re
 import uuid
 from typing import Callable, Optional
@@ -25,6 +30,13 @@ def _unauthorized(message: str) -> ApiError:
     return ApiError(401, "unauthorized", message, headers={"WWW-Authenticate": "Bearer"})
 
 
+async def disconnected(receive: Receive) -> None:
+    """Return once the client has gone away. For a route that has read its body: each later receive waits for the
+    disconnect (uvicorn answers ``http.disconnect`` once the connection is closed)."""
+    while (await receive())["type"] != "http.disconnect":
+        pass
+
+
 def request_state(scope: Scope) -> dict:
     """The per-request dict Starlette exposes as ``request.state`` (routes put the planner name and id here)."""
     return scope.setdefault("state", {})
@@ -37,11 +49,13 @@ class Guard:
         *,
         api_key: Optional[str],
         max_body_bytes: int,
+        body_timeout_s: float,
         on_response: Callable[[Scope, int], None],
     ):
         self.app = app
         self.api_key = api_key
         self.max_body_bytes = max_body_bytes
+        self.body_timeout_s = body_timeout_s
         self.on_response = on_response
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -83,7 +97,13 @@ class Guard:
             raise _unauthorized("wrong API key")
 
     def _too_large(self) -> ApiError:
-        return ApiError(413, "body_too_large", f"request body is over the limit of {self.max_body_bytes} bytes")
+        # The rest of the body is never read, so the connection cannot serve another request.
+        return ApiError(413, "body_too_large", f"request body is over the limit of {self.max_body_bytes} bytes",
+                        headers={"Connection": "close"})
+
+    def _too_slow(self) -> ApiError:
+        return ApiError(408, "body_timeout", f"the request body did not arrive within {self.body_timeout_s:g} s",
+                        headers={"Connection": "close"})
 
     def _check_declared_length(self, headers: Headers) -> None:
         declared = headers.get("content-length")
@@ -92,14 +112,22 @@ class Guard:
 
     def _limited(self, receive: Receive) -> Receive:
         received = 0
+        complete = False
+        deadline = time.monotonic() + self.body_timeout_s
 
         async def receive_limited() -> Message:
-            nonlocal received
-            message = await receive()
+            nonlocal received, complete
+            if complete:  # after the body, a receive waits for the disconnect: no limit applies
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), timeout=max(0.0, deadline - time.monotonic()))
+            except asyncio.TimeoutError:
+                raise self._too_slow() from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_body_bytes:
                     raise self._too_large()
+                complete = not message.get("more_body", False)
             return message
 
         return receive_limited

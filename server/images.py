@@ -18,6 +18,9 @@ from PIL import Image, UnidentifiedImageError
 from .errors import ApiError
 
 FORMATS = ("PNG", "JPEG")
+# Qwen-VL's processor cannot resize an image longer than 200 times its width (or the reverse): refused here, as
+# the contract's limit for every planner, before any pixel is decoded.
+MAX_ASPECT_RATIO = 200
 _SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")
 _DATA_URL = re.compile(r"^data:image/[A-Za-z0-9.+\-]+;base64,", re.IGNORECASE)
 
@@ -57,6 +60,9 @@ def decode_image(data: str, limits: ImageLimits) -> Image.Image:
         raise _bad("invalid_image", f"image has no pixels ({width}x{height})")
     if width * height > limits.max_pixels:
         raise _bad("image_too_large", f"image is {width}x{height} pixels, over the limit of {limits.max_pixels}")
+    if max(width, height) > MAX_ASPECT_RATIO * min(width, height):
+        raise _bad("invalid_image", f"image is {width}x{height} pixels: its sides may differ by at most "
+                                    f"{MAX_ASPECT_RATIO} times")
     try:
         image.load()
         return image.convert("RGB")

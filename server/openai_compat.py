@@ -8,17 +8,18 @@ directions cannot drift. The call then takes exactly the /plan path, and the pla
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Literal, Optional, Union
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from apivot_client.models import Mode, PlanRequest
+from apivot_client.models import Mode, PlanRequest, StrictBool, StrictFloat, StrictInt
 from planner.prompts import PromptParseError, parse_prompt
 
-from .errors import ApiError, error_responses, validation_error
-from .guard import request_state
+from .errors import ApiError, error_responses, require_json, validation_error
+from .guard import disconnected, request_state
 
 router = APIRouter(prefix="/v1", tags=["openai"])
 
@@ -48,16 +49,16 @@ class ChatMessage(_Lenient):
 class ChatCompletionRequest(_Lenient):
     model: str = Field(..., min_length=1, max_length=128)
     messages: list[ChatMessage] = Field(..., min_length=1, max_length=64)
-    temperature: Optional[float] = Field(None, ge=0.0, le=2.0)
-    top_p: Optional[float] = Field(None, gt=0.0, le=1.0)
-    max_tokens: Optional[int] = Field(None, ge=1, le=8192)
-    max_completion_tokens: Optional[int] = Field(None, ge=1, le=8192)
-    seed: Optional[int] = Field(None, ge=0, le=2**63 - 1)
-    n: int = 1
-    stream: bool = False
+    temperature: Optional[StrictFloat] = Field(None, ge=0.0, le=2.0)
+    top_p: Optional[StrictFloat] = Field(None, gt=0.0, le=1.0)
+    max_tokens: Optional[StrictInt] = Field(None, ge=1, le=8192)
+    max_completion_tokens: Optional[StrictInt] = Field(None, ge=1, le=8192)
+    seed: Optional[StrictInt] = Field(None, ge=0, le=2**63 - 1)
+    n: StrictInt = 1
+    stream: StrictBool = False
     # APIVOT extensions, sent with the openai client's extra_body=
     mode: Optional[Mode] = None
-    max_reasoning_tokens: Optional[int] = Field(None, ge=1, le=8192)
+    max_reasoning_tokens: Optional[StrictInt] = Field(None, ge=1, le=8192)
 
 
 class AssistantMessage(BaseModel):
@@ -114,7 +115,23 @@ def read_prompt(text: str) -> dict:
     except PromptParseError as exc:
         raise ApiError(422, "unrecognized_prompt", str(exc), field="messages") from None
     fields.pop("style")
+    # The prompt is text; the request model's numbers are strict, so the numerals are read here (a value that is
+    # not a numeral stays text, and the model names its field).
+    fields["n_arms"] = _numeral(fields["n_arms"])
+    for obj in fields["objects"]:
+        obj["point"] = [_numeral(c) for c in obj["point"]]
     return fields
+
+
+def _numeral(text: str) -> Union[int, float, str]:
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
 
 
 def _prompt_and_image(messages: list[ChatMessage]) -> tuple[str, str]:
@@ -147,7 +164,8 @@ async def list_models(request: Request) -> ModelList:
 @router.post(
     "/chat/completions",
     response_model=ChatCompletion,
-    responses=error_responses(400, 401, 404, 413, 415, 422, 503, 504),
+    responses=error_responses(400, 401, 404, 408, 413, 415, 422, 503, 504),
+    dependencies=[Depends(require_json)],
 )
 async def chat_completions(body: ChatCompletionRequest, request: Request) -> ChatCompletion:
     """One planner call in OpenAI's chat shape: `model` names the planner, the message holds the seed's prompt."""
@@ -175,7 +193,7 @@ async def chat_completions(body: ChatCompletionRequest, request: Request) -> Cha
     except ValidationError as exc:
         error = validation_error(exc.errors())
         raise ApiError(422, error.code, f"from the prompt: {error.message}", field=error.field) from None
-    plan = await service.plan(plan_request, state["request_id"])
+    plan = await service.plan(plan_request, state["request_id"], functools.partial(disconnected, request.receive))
     return ChatCompletion(
         id=f"chatcmpl-{plan.id}",
         created=int(time.time()),

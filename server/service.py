@@ -1,8 +1,15 @@
 """The planners a server hosts, and the one path every plan call takes through them.
 
-Each planner gets one worker thread (generation never runs on the event loop) and a bounded admission count: a
-call beyond ``queue_size`` is refused at once with 503 and a Retry-After estimated from recent service times.
-The request's deadline goes to ``Planner.plan``; the answer is a 504 at the deadline even if a planner overruns.
+Each planner gets one worker thread (generation never runs on the event loop) and a bounded admission count. A plan
+call is admitted first — beyond ``queue_size`` it is refused at once with 503 and a Retry-After estimated from
+recent service times — and only then is its image decoded, in a pool of ``decode_workers`` threads shared by all
+planners; then it waits for its planner's worker. Work per call is bounded at every stage:
+
+- the deadline (arrival + ``request_timeout_s``) goes to ``Planner.plan``, which checks it between units of work
+  (the model planner: before every decode step and every layer of the prefill), and the answer is a 504 at it;
+- a client that disconnects cancels its call (the worker drops it at its next check);
+- a shutdown (``begin_drain``) refuses new calls with 503 ``shutting_down`` and lets admitted ones finish until the
+  grace period ends; those still running then are cancelled and answered 503 ``shutting_down`` too.
 """
 
 from __future__ import annotations
@@ -13,14 +20,12 @@ import math
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from typing import Callable, Optional
-
-import anyio
+from dataclasses import dataclass, field
+from typing import Awaitable, Callable, Optional, TypeVar
 
 from apivot_client.models import CheckpointIdentity, PlannerInfo, PlanRequest, PlanResponse, Timing
-from planner.interface import DeadlineExceeded, Planner, PlanRequestError, PlanResult, check_deadline
-from planner.manifest import Manifest
+from planner.interface import Cancelled, DeadlineExceeded, Planner, PlanRequestError, PlanResult, check_deadline
+from planner.manifest import Manifest, verify_hashes
 from planner.registry import load_planner
 
 from .config import CheckpointSpec, ServerConfig
@@ -29,6 +34,9 @@ from .images import ImageLimits, decode_image
 from .metrics import ServiceMetrics
 
 log = logging.getLogger("apivot.server")
+T = TypeVar("T")
+# Status recorded (metrics, log) for a call whose client went away: nobody receives it (nginx's convention).
+CLIENT_CLOSED = 499
 
 
 @dataclass
@@ -51,7 +59,9 @@ class PlannerWorker:
         self._mean_service_s = 1.0  # until measured
         self._in_flight = metrics.in_flight.labels(planner.name)
 
-    def submit(self, job: Callable[[], _Done]) -> Future:
+    def admit(self) -> None:
+        """Count a call in, or refuse it (503 ``queue_full``) when ``queue_size`` calls are in already. An admitted
+        call is counted out by ``release`` or, once submitted, when its job ends."""
         with self._lock:
             if self._admitted >= self.queue_size:
                 wait_s = max(1, math.ceil(self._mean_service_s * self._admitted))
@@ -63,20 +73,39 @@ class PlannerWorker:
                 )
             self._admitted += 1
         self._in_flight.inc()
-        future = self._executor.submit(job)
-        future.add_done_callback(self._release)
-        return future
 
-    def _release(self, future: Future) -> None:
+    @property
+    def admitted(self) -> int:
+        return self._admitted
+
+    def release(self) -> None:
         with self._lock:
             self._admitted -= 1
-            if not future.cancelled() and future.exception() is None:
-                service_s = time.perf_counter() - future.result().started
-                self._mean_service_s = 0.8 * self._mean_service_s + 0.2 * service_s
         self._in_flight.dec()
+
+    def submit(self, job: Callable[[], _Done]) -> Future:
+        """Queue an admitted call's job on the worker thread; it is counted out when it ends."""
+        future = self._executor.submit(job)
+        future.add_done_callback(self._job_ended)
+        return future
+
+    def _job_ended(self, future: Future) -> None:
+        if not future.cancelled() and future.exception() is None:
+            service_s = time.perf_counter() - future.result().started
+            with self._lock:
+                self._mean_service_s = 0.8 * self._mean_service_s + 0.2 * service_s
+        self.release()
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass
+class _Call:
+    """What every stage of one plan call checks: its deadline and whether it was given up on."""
+
+    deadline: float  # time.monotonic()
+    cancelled: threading.Event = field(default_factory=threading.Event)
 
 
 class PlannerService:
@@ -89,6 +118,10 @@ class PlannerService:
         self.load_error: Optional[str] = None
         self.on_load_failure: Callable[[str], None] = lambda message: None
         self._loader: Optional[threading.Thread] = None
+        # Bounds how many images are decoded at once (and so their memory), whatever the number of callers.
+        self._decode_pool = ThreadPoolExecutor(max_workers=config.decode_workers, thread_name_prefix="image-decode")
+        self.draining = False
+        self._cut_off = asyncio.Event()  # set when the drain's grace period is over
 
     # -- loading -------------------------------------------------------------------------------------------------
 
@@ -115,8 +148,15 @@ class PlannerService:
 
     def _load(self, spec: CheckpointSpec) -> None:
         started = time.perf_counter()
+        if self.config.verify_checkpoints:
+            verify_hashes(spec.path)
+            log.info("verified the files of %s against its hashes in %.1fs", spec.path, time.perf_counter() - started)
         manifest = Manifest.load(spec.path)
-        options = {"compile_decode": self.config.compile_decode} if manifest.kind == "model" else {}  # a model's own
+        options = (  # a model's own
+            {"compile_decode": self.config.compile_decode, "max_prompt_tokens": self.config.max_prompt_tokens}
+            if manifest.kind == "model"
+            else {}
+        )
         planner = load_planner(spec.path, name=spec.name, manifest=manifest, **options)
         planner.warmup()
         self.workers[planner.name] = PlannerWorker(planner, self.config.queue_size, self.metrics)
@@ -125,12 +165,33 @@ class PlannerService:
     def close(self) -> None:
         if self._loader is not None:
             self._loader.join()
+        self._decode_pool.shutdown(wait=True, cancel_futures=True)
         for worker in self.workers.values():
             worker.close()
+
+    # -- shutting down -------------------------------------------------------------------------------------------
+
+    def begin_drain(self, grace_s: float) -> None:
+        """Refuse new calls from now on; cut off the admitted ones still running ``grace_s`` seconds from now.
+        Called on the event loop when the server starts shutting down."""
+        self.draining = True
+        asyncio.get_running_loop().call_later(grace_s, self._cut_off.set)
+        log.info("shutting down: %d plan call(s) in progress get up to %g s", self.in_progress, grace_s)
+
+    @property
+    def in_progress(self) -> int:
+        return sum(worker.admitted for worker in self.workers.values())
+
+    def _shutting_down(self) -> ApiError:
+        retry_s = max(1, math.ceil(self.config.shutdown_grace_s))
+        return ApiError(503, "shutting_down", "the server is shutting down; retry on another instance or later",
+                        headers={"Retry-After": str(retry_s)})
 
     # -- serving -------------------------------------------------------------------------------------------------
 
     def require_ready(self) -> None:
+        if self.draining:
+            raise self._shutting_down()
         if self.load_error is not None:
             raise ApiError(503, "not_ready", f"the server failed to load its planners: {self.load_error}")
         if not self.ready:
@@ -147,28 +208,42 @@ class PlannerService:
             raise ApiError(404, "unknown_planner", f"no planner {name!r}; hosted: {', '.join(self.workers)}", "planner")
         return worker
 
-    async def plan(self, request: PlanRequest, plan_id: str) -> PlanResponse:
+    async def plan(
+        self, request: PlanRequest, plan_id: str, disconnected: Callable[[], Awaitable[None]]
+    ) -> PlanResponse:
+        """One plan call. ``disconnected``: returns once the caller's connection is gone."""
         arrival = time.perf_counter()
-        deadline = time.monotonic() + self.config.request_timeout_s
+        call = _Call(deadline=time.monotonic() + self.config.request_timeout_s)
         worker = self.worker(request.planner)
-        image = await anyio.to_thread.run_sync(decode_image, request.image, self.image_limits)
-        decoded = time.perf_counter()
-
-        def job() -> _Done:
-            started = time.perf_counter()
-            check_deadline(deadline)
-            return _Done(started, worker.planner.plan(request, image, deadline=deadline))
-
-        future = worker.submit(job)
+        worker.admit()  # before anything costly: a refused call never decodes its image
+        watchers = [asyncio.ensure_future(disconnected()), asyncio.ensure_future(self._cut_off.wait())]
         try:
-            done = await asyncio.wait_for(asyncio.wrap_future(future), timeout=deadline - time.monotonic())
-        except (asyncio.TimeoutError, DeadlineExceeded):
-            raise ApiError(
-                504, "deadline_exceeded", f"no plan within the server's timeout of {self.config.request_timeout_s:g} s"
-            ) from None
-        except PlanRequestError as exc:  # e.g. a symbolic planner could not read the goal sentence
-            field = exc.field or "body"
-            raise ApiError(422, "invalid_request", f"{field}: {exc}", field=exc.field) from None
+            try:
+                decoding = asyncio.get_running_loop().run_in_executor(
+                    self._decode_pool, decode_image, request.image, self.image_limits
+                )
+                image = await self._until_given_up(decoding, call, watchers)
+            except BaseException:
+                worker.release()  # its job never ran
+                raise
+            decoded = time.perf_counter()
+
+            def job() -> _Done:
+                started = time.perf_counter()
+                check_deadline(call.deadline, call.cancelled)  # given up on while it waited: the worker moves on
+                result = worker.planner.plan(request, image, deadline=call.deadline, cancelled=call.cancelled)
+                return _Done(started, result)
+
+            try:
+                done = await self._until_given_up(asyncio.wrap_future(worker.submit(job)), call, watchers)
+            except (DeadlineExceeded, Cancelled):  # the planner stopped itself at its deadline
+                raise self._deadline_exceeded() from None
+            except PlanRequestError as exc:  # e.g. a symbolic planner could not read the goal sentence
+                field = exc.field or "body"
+                raise ApiError(422, exc.code, f"{field}: {exc}", field=exc.field) from None
+        finally:
+            for watcher in watchers:
+                watcher.cancel()
         result = done.result
         total_s = time.perf_counter() - arrival
         queue_s = done.started - decoded
@@ -195,3 +270,25 @@ class PlannerService:
         )
         self.metrics.observe_plan(worker.planner.name, result.usage, total_s, queue_s)
         return response
+
+    def _deadline_exceeded(self) -> ApiError:
+        return ApiError(
+            504, "deadline_exceeded", f"no plan within the server's timeout of {self.config.request_timeout_s:g} s"
+        )
+
+    async def _until_given_up(self, stage: "asyncio.Future[T]", call: _Call, watchers: list[asyncio.Future]) -> T:
+        """The stage's result, unless the deadline passes, the client disconnects or the drain's grace period ends
+        first: then the call is cancelled (a stage still queued never starts, a running planner stops at its next
+        check) and answered 504, 499 (to nobody) or 503."""
+        disconnect, cut_off = watchers
+        timeout = call.deadline - time.monotonic()
+        done, _ = await asyncio.wait([stage, *watchers], timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
+        if stage in done:
+            return stage.result()
+        call.cancelled.set()
+        stage.cancel()
+        if disconnect in done:
+            raise ApiError(CLIENT_CLOSED, "client_disconnected", "the client closed the connection")
+        if cut_off in done:
+            raise self._shutting_down()
+        raise self._deadline_exceeded()

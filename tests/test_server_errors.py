@@ -5,6 +5,7 @@ No input may produce a 500. The server here has small limits so that each limit 
 
 import base64
 import io
+import json
 import socket
 import struct
 import zlib
@@ -16,7 +17,7 @@ from PIL import Image
 
 from apivot_client.models import ErrorBody
 
-from test_server_common import RANDOM_CHECKPOINT, plan_body, png_bytes, serve
+from test_server_common import RANDOM_CHECKPOINT, plan_body, png_b64, png_bytes, serve
 
 MAX_BODY = 200_000
 MAX_IMAGE_BYTES = 20_000
@@ -68,6 +69,12 @@ CASES = [
     ("json-string", dict(content=b'"plan"', headers=JSON), 422, "invalid_request", None),
     ("empty-body", dict(content=b"", headers=JSON), 422, "missing_field", None),
     ("no-content-type", dict(content=b'{"goal": "x"}'), 415, "unsupported_media_type", None),
+    ("valid-body-no-content-type", dict(content=json.dumps(plan_body()).encode()), 415, "unsupported_media_type",
+     None),
+    ("valid-body-as-text-plain", dict(content=json.dumps(plan_body()).encode(), headers={"Content-Type": "text/plain"}),
+     415, "unsupported_media_type", None),
+    ("valid-body-json-lookalike", dict(content=json.dumps(plan_body()).encode(),
+                                       headers={"Content-Type": "text/json+x"}), 415, "unsupported_media_type", None),
     ("text-plain", dict(content=b'{"goal": "x"}', headers={"Content-Type": "text/plain"}), 415,
      "unsupported_media_type", None),
     ("form", dict(data={"goal": "x"}), 415, "unsupported_media_type", None),
@@ -96,6 +103,18 @@ CASES = [
      422, "invalid_request", "objects.0.point.0"),
     ("n-arms-zero", dict(json=plan_body(n_arms=0)), 422, "invalid_request", "n_arms"),
     ("n-arms-huge", dict(json=plan_body(n_arms=10**12)), 422, "invalid_request", "n_arms"),
+    # strict wire types: no lax coercion of floats, booleans or strings into integers and back
+    ("n-arms-a-float", dict(json=plan_body(n_arms=2.0)), 422, "invalid_request", "n_arms"),
+    ("n-arms-a-string", dict(json=plan_body(n_arms="2")), 422, "invalid_request", "n_arms"),
+    ("step-false", dict(json=plan_body(step=False)), 422, "invalid_request", "step"),
+    ("max-new-tokens-a-float", dict(json=plan_body(max_new_tokens=16.0)), 422, "invalid_request", "max_new_tokens"),
+    ("seed-a-float", dict(json=plan_body(seed=3.0)), 422, "invalid_request", "seed"),
+    ("seed-true", dict(json=plan_body(seed=True)), 422, "invalid_request", "seed"),
+    ("return-latents-one", dict(json=plan_body(return_latents=1)), 422, "invalid_request", "return_latents"),
+    ("temperature-a-string", dict(json=plan_body(temperature="0.5")), 422, "invalid_request", "temperature"),
+    ("temperature-true", dict(json=plan_body(temperature=True)), 422, "invalid_request", "temperature"),
+    ("point-a-string", dict(json=plan_body(objects=[{"name": "bowl_1", "point": ["1", 2]}])), 422, "invalid_request",
+     "objects.0.point.0"),
     ("temperature-negative", dict(json=plan_body(temperature=-1)), 422, "invalid_request", "temperature"),
     ("temperature-infinite", dict(content=b'{"goal":"g","image":"x","objects":[{"name":"a_1","point":[1,1]}],'
                                   b'"temperature":1e400}', headers=JSON), 422, "invalid_request", "temperature"),
@@ -129,11 +148,12 @@ CASES = [
     ("image-over-byte-limit", dict(json=plan_body(image=b64(encoded(Image.fromarray(NOISE), "PNG")))), 400,
      "image_too_large", "image"),
     ("image-zero-width", dict(json=plan_body(image=b64(png_header_only(0, 10)))), 400, "invalid_image", "image"),
+    # the model's processor cannot resize an image whose sides differ more than 200 times
+    ("image-300x1", dict(json=plan_body(image=png_b64((300, 1)))), 400, "invalid_image", "image"),
+    ("image-16x4000", dict(json=plan_body(image=png_b64((16, 4000)))), 400, "invalid_image", "image"),
     # routing
     ("unknown-planner", dict(json=plan_body(planner="gpt-9")), 404, "unknown_planner", "planner"),
     ("body-over-limit", dict(json=plan_body(goal="x", constraints=["y" * 400] * 600)), 413, "body_too_large", None),
-    ("chunked-body-over-limit", dict(content=(b"x" * 50_000 for _ in range(6)), headers=JSON), 413, "body_too_large",
-     None),
 ]
 
 WRONG_ROUTES = [
@@ -182,6 +202,67 @@ def test_wrong_method_or_path(url, method, path, status, code):
 )
 def test_unusual_but_valid_png_is_accepted(url, image):
     assert httpx.post(url + "/plan", json=plan_body(image=b64(encoded(image, "PNG")))).status_code == 200
+
+
+@pytest.mark.parametrize("size", [(200, 1), (1, 200), (4000, 20)], ids=["200x1", "1x200", "4000x20"])
+def test_an_aspect_ratio_up_to_200_is_accepted(url, size):
+    assert httpx.post(url + "/plan", json=plan_body(image=png_b64(size))).status_code == 200
+
+
+@pytest.mark.parametrize(
+    "content_type", ["application/json", "application/json; charset=utf-8", "Application/JSON",
+                     "application/vnd.apivot+json", "application/json ;charset=utf-8"]
+)
+def test_json_media_types_with_parameters_are_accepted(url, content_type):
+    response = httpx.post(url + "/plan", content=json.dumps(plan_body()).encode(), headers={"Content-Type": content_type})
+    assert response.status_code == 200, response.text
+
+
+@pytest.fixture
+def chunked_body():
+    """A fresh chunked upload of 300 kB (over MAX_BODY) for each test: a generator is used up by one request."""
+    return (b"x" * 50_000 for _ in range(6))
+
+
+def test_a_chunked_body_over_the_limit_is_a_413(url, chunked_body):
+    check_error(httpx.post(url + "/plan", content=chunked_body, headers=JSON), 413, "body_too_large")
+
+
+def _body_of_size(size: int) -> bytes:
+    """A valid plan body padded (with whitespace, still valid JSON) to exactly ``size`` bytes."""
+    body = json.dumps(plan_body()).encode()
+    return body + b" " * (size - len(body))
+
+
+@pytest.mark.parametrize("chunked", [False, True], ids=["content-length", "chunked"])
+def test_a_body_of_exactly_the_limit_is_read_and_one_byte_more_is_a_413(url, chunked):
+    def send(body: bytes) -> httpx.Response:
+        content = (body[i : i + 40_000] for i in range(0, len(body), 40_000)) if chunked else body
+        return httpx.post(url + "/plan", content=content, headers=JSON)
+
+    assert send(_body_of_size(MAX_BODY)).status_code == 200
+    check_error(send(_body_of_size(MAX_BODY + 1)), 413, "body_too_large")
+
+
+def test_the_message_lists_eight_problems_and_counts_the_rest(url):
+    body = plan_body(objects=[{"name": f"o {i}", "point": [1, 1]} for i in range(11)])
+    response = httpx.post(url + "/plan", json=body)
+    check_error(response, 422, "invalid_request", "objects.0.name")
+    message = response.json()["error"]["message"]
+    assert message.count("objects.") == 8 and "objects.7.name" in message and "objects.8.name" not in message
+    assert message.endswith("... and 3 more")
+
+
+def test_exactly_eight_problems_are_all_listed(url):
+    body = plan_body(objects=[{"name": f"o {i}", "point": [1, 1]} for i in range(8)])
+    message = httpx.post(url + "/plan", json=body).json()["error"]["message"]
+    assert message.count("objects.") == 8 and "more" not in message
+
+
+def test_a_405_names_the_allowed_methods(url):
+    response = httpx.get(url + "/plan")
+    check_error(response, 405, "method_not_allowed")
+    assert response.headers["allow"] == "POST"
 
 
 def test_jpeg_is_accepted(url):

@@ -29,7 +29,7 @@ from peft import LoraConfig, PeftModel, get_peft_model
 from torch import nn
 
 from planner.latent import ProjectionHead, ProjectionHeadConfig, load_projection_head, save_projection_head
-from planner.manifest import MANIFEST_NAME, Manifest, ManifestError, resolve_ref
+from planner.manifest import MANIFEST_NAME, Manifest, ManifestError, resolve_ref, write_hashes
 from planner.modeling import (
     ImageTextProcessor,
     VisualThoughtTokenIds,
@@ -363,6 +363,7 @@ def save_stage_result(
         prompt_style=config.prompt_style,
         notes=notes,
     ).save(tmp)
+    write_hashes(tmp)
     if folder.exists():
         shutil.rmtree(folder)
     tmp.rename(folder)

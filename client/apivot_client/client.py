@@ -5,14 +5,17 @@
     for action in plan.actions: ...
 
 Requests are validated here with the same models the server uses, so a typo fails before anything is sent. A 503
-(queue full, still loading) is retried with exponential backoff that honours Retry-After, a bounded number of
-times; any other error status raises the typed error of ``apivot_client.errors``.
+(queue full, still loading, shutting down) is retried a bounded number of times: after the server's Retry-After
+when it sends one (in full: waiting less only earns another 503), else after an exponential backoff capped at
+``max_backoff_s``; a Retry-After over ``max_retry_after_s`` is not waited for, the error is raised at once. Any other
+error status raises the typed error of ``apivot_client.errors``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import base64
+import email.utils
 import io
 import os
 import time
@@ -58,10 +61,18 @@ def build_request(image: Any, goal: str, objects: ObjectsArg, **options: Any) ->
 
 
 def _retry_after(response: httpx.Response) -> Optional[float]:
-    try:
-        return max(0.0, float(response.headers["retry-after"]))
-    except (KeyError, ValueError):
+    """Retry-After in seconds: delay-seconds or an HTTP-date (RFC 9110); None when absent or unreadable."""
+    value = response.headers.get("retry-after", "").strip()
+    if not value:
         return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        try:
+            seconds = email.utils.parsedate_to_datetime(value).timestamp() - time.time()
+        except (TypeError, ValueError, IndexError, OverflowError):
+            return None
+    return max(0.0, seconds) if seconds == seconds else None  # NaN is no answer
 
 
 def _raise_for_status(response: httpx.Response) -> None:
@@ -96,6 +107,7 @@ class _ClientBase:
         max_retries: int = 3,
         backoff_s: float = 0.5,
         max_backoff_s: float = 10.0,
+        max_retry_after_s: float = 120.0,
     ):
         if max_retries < 0:
             raise ValueError("max_retries must be >= 0")
@@ -103,16 +115,22 @@ class _ClientBase:
         self.max_retries = max_retries
         self.backoff_s = backoff_s
         self.max_backoff_s = max_backoff_s
+        self.max_retry_after_s = max_retry_after_s
         api_key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self._http = self._http_class(base_url=self.base_url, headers=headers, timeout=timeout)
 
     def _retry_delay(self, attempt: int, error: ServiceUnavailableError) -> Optional[float]:
-        """Seconds to wait before retry ``attempt`` (0-based), or None when retries are spent."""
+        """Seconds to wait before retry ``attempt`` (0-based), or None when retries are spent or the server asks for
+        a longer wait than ``max_retry_after_s``."""
         if attempt >= self.max_retries:
             return None
-        backoff = self.backoff_s * (2**attempt)
-        return min(self.max_backoff_s, max(backoff, error.retry_after or 0.0))
+        backoff = min(self.max_backoff_s, self.backoff_s * (2**attempt))
+        if error.retry_after is None:
+            return backoff
+        if error.retry_after > self.max_retry_after_s:
+            return None
+        return max(backoff, error.retry_after)
 
     def _connection_error(self, method: str, path: str, exc: Exception) -> PlannerConnectionError:
         return PlannerConnectionError(f"{method} {self.base_url}{path}: {exc!r}")

@@ -4,13 +4,16 @@ These pydantic models are the contract itself: the server validates requests and
 and the client builds requests and parses responses with them. Requests reject unknown fields (a typo in a field
 name is an error, not a silently ignored option); responses ignore unknown fields so that an older client keeps
 working against a newer server.
+
+Request fields are strictly typed: an integer field takes only a JSON integer (``2.0`` and ``true`` are errors), a
+boolean only ``true``/``false``, a number an integer or a float (never a string or a boolean).
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, StringConstraints, field_validator
 
 SCHEMA_VERSION = "1"
 
@@ -27,7 +30,11 @@ PRIMITIVE_SIGNATURES: dict[str, str] = {
 ObjectName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z][A-Za-z0-9_]*$", min_length=1, max_length=64)]
 Op = Literal["open", "pick", "place"]
 Mode = Literal["adaptive", "always", "never"]
-Coordinate = Annotated[float, Field(ge=0, le=1000)]
+# Strict scalars of the request models (lax pydantic would read "n_arms": 2.0 as 2 and "step": false as 0).
+StrictInt = Annotated[int, Strict()]
+StrictFloat = Annotated[float, Strict()]  # an int is still a number
+StrictBool = Annotated[bool, Strict()]
+Coordinate = Annotated[StrictFloat, Field(ge=0, le=1000)]
 
 
 class _Request(BaseModel):
@@ -55,20 +62,22 @@ class PlanRequest(_Request):
     constraints: list[Annotated[str, StringConstraints(min_length=1, max_length=500)]] = Field(
         default_factory=list, max_length=256, description="Symbolic facts, one sentence each (see the harness docs)."
     )
-    n_arms: int = Field(1, ge=1, le=4)
+    n_arms: StrictInt = Field(1, ge=1, le=4)
     actions: Optional[list[Op]] = Field(
         None, min_length=1, max_length=3, description="Override of the primitive set offered to the planner."
     )
     mode: Mode = "adaptive"
-    max_new_tokens: int = Field(1024, ge=1, le=8192)
-    max_reasoning_tokens: Optional[int] = Field(None, ge=1, le=8192)
-    temperature: float = Field(0.0, ge=0.0, le=2.0)
-    top_p: float = Field(1.0, gt=0.0, le=1.0)
-    seed: Optional[int] = Field(None, ge=0, le=2**63 - 1)
+    max_new_tokens: StrictInt = Field(1024, ge=1, le=8192)
+    max_reasoning_tokens: Optional[StrictInt] = Field(None, ge=1, le=8192)
+    temperature: StrictFloat = Field(
+        0.0, ge=0.0, le=2.0, description="0: greedy. Any value > 0 is safe; a tiny one samples the argmax (greedy)."
+    )
+    top_p: StrictFloat = Field(1.0, gt=0.0, le=1.0, description="The nucleus always keeps the most likely token.")
+    seed: Optional[StrictInt] = Field(None, ge=0, le=2**63 - 1)
     request_id: Optional[str] = Field(None, min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._:\-]+$")
     episode_id: Optional[str] = Field(None, min_length=1, max_length=128)
-    step: Optional[int] = Field(None, ge=0, le=1_000_000)
-    return_latents: bool = False
+    step: Optional[StrictInt] = Field(None, ge=0, le=1_000_000)
+    return_latents: StrictBool = False
 
     @field_validator("objects")
     @classmethod

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import itertools
 import random
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -192,8 +193,15 @@ class FastDownwardPlanner(Planner):
         )
         self.solve(request, parse_goal(request.goal), deadline=None)
 
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
-        check_deadline(deadline)
+    def plan(
+        self,
+        request: PlanRequest,
+        image: Image.Image,
+        *,
+        deadline: Optional[float] = None,
+        cancelled: Optional[threading.Event] = None,
+    ) -> PlanResult:
+        check_deadline(deadline, cancelled)
         started = time.perf_counter()
         goal = parse_goal(request.goal)  # GoalParseError: the server answers 422 naming the problem
         goal_formula(goal)  # an impossible sorting goal is the request's fault too

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import random
+import threading
 import time
 from pathlib import Path
 from typing import Optional
@@ -52,8 +53,15 @@ class RandomPlanner(Planner):
     def info(self) -> PlannerInfo:
         return self._info
 
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None) -> PlanResult:
-        check_deadline(deadline)
+    def plan(
+        self,
+        request: PlanRequest,
+        image: Image.Image,
+        *,
+        deadline: Optional[float] = None,
+        cancelled: Optional[threading.Event] = None,
+    ) -> PlanResult:
+        check_deadline(deadline, cancelled)
         started = time.perf_counter()
         seed = request.seed if request.seed is not None else request_seed(request)
         ops = request.actions or list(PRIMITIVE_OPS)
