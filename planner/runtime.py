@@ -97,8 +97,9 @@ class ModelPlanner(Planner):
             objects=[SceneObject(name="bowl_1", point=(500, 500)), SceneObject(name="minifridge_1", point=(800, 400))],
             max_new_tokens=4,
         )
-        self.decoder.warmup(self.decoder.encode_prompt(Image.new("RGB", (64, 64)), self.prompt(request)))
-        self.plan(request, Image.new("RGB", (64, 64)))
+        batch = self.decoder.encode_prompt(Image.new("RGB", (64, 64)), self.prompt(request))
+        self.decoder.warmup(batch)
+        self._result(request, self.decoder.decode(batch, settings_for(request)), 0.0)  # whatever max_prompt_tokens is
 
     def prompt(self, request: PlanRequest) -> str:
         return build_prompt(
