@@ -30,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from planner.manifest import MANIFEST_NAME, Manifest  # noqa: E402
+from planner.manifest import MANIFEST_NAME, Manifest, write_hashes  # noqa: E402
 
 
 def _run(*args: str) -> None:
@@ -94,6 +94,7 @@ def _copy_into_place(build, dest: Path) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     build(tmp)
+    write_hashes(tmp)
     shutil.rmtree(dest, ignore_errors=True)
     tmp.rename(dest)
 

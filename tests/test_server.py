@@ -139,3 +139,28 @@ def test_openapi_yaml_is_the_generated_schema():
     paths = yaml.safe_load(committed)["paths"]
     assert {"/plan", "/health", "/ready", "/planners", "/version", "/metrics", "/v1/chat/completions"} <= set(paths)
     assert paths["/health"]["get"]["security"] == []
+
+
+def test_the_served_schema_states_the_servers_own_auth_mode(url):
+    open_schema = httpx.get(url + "/openapi.json").json()
+    assert "security" not in open_schema and "securitySchemes" not in open_schema.get("components", {})
+    assert all("401" not in op["responses"] for ops in open_schema["paths"].values() for op in ops.values())
+    with serve(RANDOM_CHECKPOINT, api_key="k3y") as keyed:
+        schema = httpx.get(keyed.url + "/openapi.json", headers={"Authorization": "Bearer k3y"}).json()
+    assert schema["security"] == [{"bearer": []}]
+    assert schema["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+    assert schema["paths"]["/health"]["get"]["security"] == []
+    assert "401" in schema["paths"]["/plan"]["post"]["responses"]
+
+
+def test_the_committed_schema_makes_the_key_optional_and_documents_500_and_503_everywhere():
+    schema = yaml.safe_load((ROOT / "openapi.yaml").read_text())
+    assert schema["security"] == [{"bearer": []}, {}]
+    for path, operations in schema["paths"].items():
+        for method, operation in operations.items():
+            for status in ("500", "503"):
+                body = operation["responses"][status]["content"]["application/json"]["schema"]
+                assert body == {"$ref": "#/components/schemas/ErrorBody"}, (method, path, status)
+    plan = schema["paths"]["/plan"]["post"]["responses"]
+    assert {"400", "401", "404", "408", "413", "415", "422", "503", "504"} <= set(plan)
+    assert "shutting_down" in plan["503"]["description"] and "prompt_too_long" in plan["422"]["description"]

@@ -1,9 +1,13 @@
 """`python -m server` and `scripts/demo.py` as a user runs them: real processes on free loopback ports."""
 
 import os
+import shutil
+import signal
 import socket
 import subprocess
 import sys
+import threading
+import time
 
 import httpx
 import pytest
@@ -12,7 +16,7 @@ from apivot_client import AuthenticationError, PlannerClient
 from planner.manifest import Manifest
 from server.__main__ import openapi_yaml
 
-from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, ROOT, png_bytes
+from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, ROOT, plan_body, png_bytes
 
 SERVER = [sys.executable, "-m", "server"]
 
@@ -47,6 +51,53 @@ def test_serves_with_the_api_key_from_the_environment_and_stops_cleanly():
         _, stderr = process.communicate(timeout=30)
     # uvicorn shuts down gracefully, then re-raises the SIGTERM it caught (status -15), as a signalled process should
     assert process.returncode in (0, -15) and "Traceback" not in stderr, stderr
+
+
+def test_sigterm_drains_answers_what_is_cut_off_with_json_503_and_exits_by_the_signal(tiny_checkpoint):
+    port = free_port()
+    process = subprocess.Popen(
+        SERVER + ["--checkpoint", str(tiny_checkpoint), "--port", str(port), "--shutdown-grace-s", "1",
+                  "--log-level", "warning"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    answers = []
+    try:
+        with PlannerClient(url) as client:
+            client.wait_ready(timeout=120)
+        calls = [threading.Thread(target=lambda: answers.append(httpx.post(
+            url + "/plan", json=plan_body(max_new_tokens=8192, mode="never"), timeout=60))) for _ in range(3)]
+        for call in calls:
+            call.start()
+        while 'apivot_in_flight{planner="tiny-random"} 3.0' not in httpx.get(url + "/metrics").text:
+            time.sleep(0.02)
+        started = time.monotonic()
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=30)
+        stopped_s = time.monotonic() - started
+        for call in calls:
+            call.join()
+    finally:
+        process.kill()
+    assert [a.status_code for a in answers] == [503] * 3
+    assert all(a.json()["error"]["code"] == "shutting_down" and a.headers["retry-after"] == "1" for a in answers)
+    # uvicorn re-raises the SIGTERM it caught once drained: status -15 here, 143 in a shell (docs/api.md)
+    assert process.returncode == -signal.SIGTERM and "Traceback" not in stderr, stderr
+    assert stopped_s < 1 + 3
+
+
+def test_verify_checkpoints_refuses_a_corrupted_checkpoint_with_status_1(tiny_checkpoint, tmp_path):
+    corrupted = shutil.copytree(tiny_checkpoint, tmp_path / "corrupted")
+    (corrupted / "f_phi.safetensors").write_bytes((corrupted / "f_phi.safetensors").read_bytes()[:-1] + b"\0")
+    result = run(SERVER + ["--checkpoint", str(corrupted), "--port", str(free_port()), "--verify-checkpoints",
+                           "--log-level", "warning"])
+    assert result.returncode == 1 and "f_phi.safetensors: contents differ" in result.stderr, result.stderr
+
+
+@pytest.mark.parametrize("key", [" padded ", "kéy"], ids=["whitespace", "non-ascii"])
+def test_an_api_key_no_client_could_send_exits_2(key):
+    result = run(SERVER + ["--checkpoint", str(RANDOM_CHECKPOINT), "--api-key", key])
+    assert result.returncode == 2 and "api_key" in result.stderr and key.strip() not in result.stderr
 
 
 @pytest.mark.slow

@@ -18,7 +18,7 @@ from safetensors.torch import load_file
 
 from apivot_client.models import PlanRequest
 from planner.decoding import CachedSequence
-from planner.manifest import Manifest
+from planner.manifest import Manifest, verify_hashes
 from planner.modeling import stop_token_ids
 from planner.registry import load_planner
 from training.collator import Collator, load_image, model_inputs
@@ -59,6 +59,8 @@ def test_the_curriculum_writes_a_servable_checkpoint(trained_run, tiny_checkpoin
     stages = trained_run / "run" / "stages"
     assert sorted(p.name for p in stages.iterdir()) == ["1-comprehension", "2-generation", "3-adaptive"]
     assert all(Manifest.load(p).adapter == "adapter" for p in stages.iterdir())  # each stage result is servable
+    for checkpoint in [trained_run, *stages.iterdir()]:  # each with the hashes --verify-checkpoints checks
+        verify_hashes(checkpoint)
 
     # Stage 1 leaves f_phi as it was; Stages 2 and 3 train it.
     base_f_phi = load_file(str(tiny_checkpoint / "f_phi.safetensors"))
@@ -183,6 +185,7 @@ def test_text_sft_as_a_full_fine_tune_writes_a_plain_base(tiny_checkpoint, train
     assert run_curriculum(config, progress=False) == out
     manifest = Manifest.load(out)
     assert (manifest.base_model, manifest.adapter, manifest.prompt_style) == ("base", None, "text")
+    verify_hashes(out)  # its own base/ included
     assert (out / "base" / "config.json").is_file() and (out / "base" / "tokenizer.json").is_file()
     trained = load_file(str(out / "base" / "model.safetensors"))
     original = load_file(str(tiny_checkpoint / "base" / "model.safetensors"))

@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 from transformers import get_cosine_schedule_with_warmup
 
-from planner.manifest import Manifest
+from planner.manifest import Manifest, write_hashes
 
 from .collator import Collator
 from .config import StageConfig, TrainConfig
@@ -497,4 +497,5 @@ def write_final_checkpoint(layout: RunLayout, source: Path, config: TrainConfig,
                  + ", ".join(s.name for s in config.stages if s.enabled) + ")",
     })
     final.save(out)
+    write_hashes(out)
     return out
