@@ -10,7 +10,9 @@ from apivot_client.models import Action
 from planner.grammar import (
     ReferenceStep,
     format_action,
+    format_actions_for_prompt,
     parse_action_line,
+    parse_answer,
     parse_output,
     render_trace,
     visual_thought_span,
@@ -144,3 +146,146 @@ def test_text_style_takes_the_last_answer_line():
     out = parse_output(text, OBJECTS, style="text")
     assert [format_action(a) for a in out.actions] == ["pick(bowl_1)", "place(bowl_1, minifridge_1, 500, 500)"]
     assert parse_output("Step 1: no plan", OBJECTS, style="text").invalid_actions[0].reason.startswith("no 'Answer:'")
+
+
+# -- the edges of split_output / parse_output (each pins one decision of the parser) ------------------------------
+
+
+def test_apivot_output_without_think_open_starts_its_reasoning_at_the_beginning():
+    out = parse_output("Step 1: go.</think><answer>\npick(bowl_1)\n</answer>", OBJECTS)
+    assert out.reasoning == "Step 1: go." and [s.text for s in out.steps] == ["go."]
+    assert out.actions == [Action(op="pick", object="bowl_1")]
+
+
+def test_apivot_output_without_think_close_ends_its_reasoning_at_the_answer():
+    out = parse_output("<think>Step 1: go.<answer>\npick(bowl_1)\n</answer>", OBJECTS)
+    assert out.reasoning == "Step 1: go." and out.answer == "\npick(bowl_1)\n"
+    assert out.actions == [Action(op="pick", object="bowl_1")]
+
+
+def test_apivot_output_that_is_only_an_answer():
+    out = parse_output("<answer>\nopen(minifridge_1)\n</answer>", OBJECTS)
+    assert out.reasoning == "" and out.steps == [] and out.answer == "\nopen(minifridge_1)\n"
+    assert out.actions == [Action(op="open", object="minifridge_1")] and out.invalid_actions == []
+
+
+def test_an_empty_answer_has_no_actions_and_no_invalid_lines():
+    out = parse_output("<think>Step 1: nothing to do.</think><answer></answer>", OBJECTS)
+    assert out.answer == "" and out.actions == [] and out.invalid_actions == []
+
+
+def test_answer_tags_inside_the_reasoning_before_think_do_not_count():
+    # The answer is looked for after <think>: an <answer> before it is text of the prompt echo, not the answer.
+    out = parse_output("<answer>x</answer><think>Step 1: go.</think>", OBJECTS)
+    assert out.answer is None and out.reasoning == "Step 1: go."
+    assert "<answer> section" in out.invalid_actions[0].reason
+
+
+def test_text_after_the_answer_close_is_ignored():
+    out = parse_output("<think></think><answer>\npick(bowl_1)\n</answer>\npick(bowl_2)", OBJECTS)
+    assert out.actions == [Action(op="pick", object="bowl_1")] and out.invalid_actions == []
+
+
+def test_visual_thoughts_are_counted_in_the_reasoning_only():
+    vt = visual_thought_span(2)
+    out = parse_output(f"<think>Step 1: a {vt} Step 2: b {vt}</think><answer>\n{vt}\n</answer>", OBJECTS)
+    assert out.visual_thoughts == 2 and [s.visual_thought for s in out.steps] == [True, True]
+    assert [s.text for s in out.steps] == ["a", "b"]
+
+
+def test_steps_are_numbered_in_order_whatever_the_model_wrote():
+    out = parse_output("<think>Step 3: a Step 3: b step 7 : c</think><answer>\n</answer>", OBJECTS)
+    assert [(s.index, s.text) for s in out.steps] == [(1, "a"), (2, "b"), (3, "c")]
+
+
+def test_text_before_the_first_step_is_not_a_step():
+    out = parse_output("<think>I look. Step 1: go.</think><answer>\n</answer>", OBJECTS)
+    assert [s.text for s in out.steps] == ["go."]
+
+
+def test_text_style_answer_line_variants():
+    for line in ["Answer:", "answer :", "**Answer:**", "## Answer:", "  ANSWER:  "]:
+        out = parse_output(f"Step 1: go.\n{line}\npick(bowl_1)", OBJECTS, style="text")
+        assert out.actions == [Action(op="pick", object="bowl_1")], line
+        assert out.reasoning == "Step 1: go.\n"
+
+
+def test_text_style_answer_at_position_zero():
+    out = parse_output("Answer:\npick(bowl_1)", OBJECTS, style="text")
+    assert out.reasoning == "" and out.actions == [Action(op="pick", object="bowl_1")]
+
+
+@pytest.mark.parametrize(
+    "line",
+    ["`pick(bowl_1)`", "``pick(bowl_1)``", "- `pick(bowl_1)`", "1. `pick(bowl_1)`", "  pick ( bowl_1 ) ."],
+)
+def test_backtick_wrapped_and_bulleted_lines_parse(line):
+    assert parse_action_line(line, OBJECTS) == Action(op="pick", object="bowl_1")
+
+
+@pytest.mark.parametrize(
+    "line, expected",
+    [
+        ("place(`bowl_1`, 'minifridge_1', 1.5, .5)", Action(op="place", object="bowl_1", target="minifridge_1",
+                                                          point=(1.5, 0.5))),
+        ("place(bowl_1, minifridge_1, +0, 1000)", Action(op="place", object="bowl_1", target="minifridge_1",
+                                                       point=(0.0, 1000.0))),
+        ("place(bowl_1, minifridge_1, [0, 1000.])", Action(op="place", object="bowl_1", target="minifridge_1",
+                                                         point=(0.0, 1000.0))),
+    ],
+)
+def test_place_coordinates_at_the_edges(line, expected):
+    assert parse_action_line(line, OBJECTS) == expected
+
+
+@pytest.mark.parametrize(
+    "line, reason",
+    [
+        ("place(bowl_1, minifridge_1, 1e3, 2)", "u must be a number"),
+        ("place(bowl_1, minifridge_1, 2, nan)", "v must be a number"),
+        ("place(bowl_1, minifridge_1, 1000.01, 2)", "u out of range [0, 1000]: 1000.01"),
+        ("place(bowl_1, minifridge_1, 2, -0.5)", "v out of range [0, 1000]: -0.5"),
+        ("pick()", "pick takes 1 argument(s) as pick(obj), got 0"),
+        ("place(bowl_1)", "place takes 4 argument(s) as place(obj, target, u, v), got 1"),
+        ("open(minifridge_1", "not an action: expected op(arguments)"),
+        ("(bowl_1)", "not an action"),
+        ("9pick(bowl_1)", "not an action"),
+        ("Fly(bowl_1)", "unknown action 'Fly'; known: open, pick, place"),
+        ("place(fridge_9, bowl_1, 1, 2)", "unknown object 'fridge_9': not in the scene's object list"),
+    ],
+)
+def test_more_lines_rejected_with_their_exact_reason(line, reason):
+    parsed = parse_action_line(line, OBJECTS)
+    assert not isinstance(parsed, Action) and reason in parsed.reason, parsed
+
+
+def test_allowed_ops_reach_every_line_through_parse_answer_and_parse_output():
+    answer = "open(minifridge_1)\n\n  \npick(bowl_1)\nplace(bowl_1, minifridge_1, 1, 2)\n"
+    actions, invalid = parse_answer(answer, OBJECTS, allowed_ops=["pick"])
+    assert actions == [Action(op="pick", object="bowl_1")]
+    assert [i.line for i in invalid] == ["open(minifridge_1)", "place(bowl_1, minifridge_1, 1, 2)"]
+    assert all("allowed: pick" in i.reason for i in invalid)
+    out = parse_output(f"<think></think><answer>{answer}</answer>", OBJECTS, allowed_ops=("open", "place"))
+    assert [a.op for a in out.actions] == ["open", "place"] and [i.line for i in out.invalid_actions] == ["pick(bowl_1)"]
+    assert parse_answer(answer, OBJECTS) == (parse_output(f"<answer>{answer}</answer>", OBJECTS).actions, [])
+
+
+def test_parse_answer_takes_objects_as_any_iterable():
+    actions, _ = parse_answer("pick(bowl_1)\npick(bowl_2)", iter(OBJECTS))
+    assert [a.object for a in actions] == ["bowl_1", "bowl_2"]  # the iterator is read once, for every line
+
+
+def test_the_round_trip_numbers_steps_and_places_visual_thoughts_after_their_text():
+    plan = [Action(op="pick", object="bowl_1")]
+    steps = [ReferenceStep("look", True), ReferenceStep("grab", False)]
+    apivot = render_trace(steps, plan, style="apivot", k=2)
+    assert apivot == ("<think>Step 1: look " + visual_thought_span(2) + " Step 2: grab</think><answer>\n"
+                      "pick(bowl_1)\n</answer>")
+    assert render_trace(steps, plan, style="text") == "Step 1: look\nStep 2: grab\nAnswer:\npick(bowl_1)"
+    assert render_trace([ReferenceStep("  padded  ", False)], plan, style="text").startswith("Step 1: padded\n")
+    assert visual_thought_span(3) == "<|vt_start|>" + "<|vt_pad|>" * 3 + "<|vt_end|>"
+
+
+def test_the_prompt_lists_the_signatures_of_the_offered_ops():
+    assert format_actions_for_prompt() == "open(obj), pick(obj), place(obj, target, u, v)"
+    assert format_actions_for_prompt(["place", "pick"]) == "place(obj, target, u, v), pick(obj)"

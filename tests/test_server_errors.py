@@ -17,18 +17,38 @@ from PIL import Image
 
 from apivot_client.models import ErrorBody
 
-from test_server_common import RANDOM_CHECKPOINT, plan_body, png_b64, png_bytes, serve
+from fastapi import HTTPException
+
+from server.background import BackgroundServer
+from server.config import CheckpointSpec, ServerConfig
+from server.errors import ERROR_CODES
+
+from test_server_common import RANDOM_CHECKPOINT, plan_body, png_b64, png_bytes, wait_ready
 
 MAX_BODY = 200_000
 MAX_IMAGE_BYTES = 20_000
 MAX_PIXELS = 100_000
 
 
+def _raise(exc: Exception):
+    async def route():
+        raise exc
+
+    return route
+
+
 @pytest.fixture(scope="module")
 def url():
-    with serve(
-        RANDOM_CHECKPOINT, max_body_bytes=MAX_BODY, max_image_bytes=MAX_IMAGE_BYTES, max_image_pixels=MAX_PIXELS
-    ) as server:
+    config = ServerConfig(checkpoints=[CheckpointSpec.parse(str(RANDOM_CHECKPOINT))], max_body_bytes=MAX_BODY,
+                          max_image_bytes=MAX_IMAGE_BYTES, max_image_pixels=MAX_PIXELS)
+    server = BackgroundServer(config)
+    # Routes that fail the way only a bug (or a third-party component) can, to check the handlers' fallbacks.
+    server.app.add_api_route("/test/bug", _raise(RuntimeError("boom")))
+    server.app.add_api_route("/test/http-409", _raise(HTTPException(409, "conflict here")))
+    server.app.add_api_route("/test/http-502", _raise(HTTPException(502, "bad gateway here", headers={"X-Up": "1"})))
+    server.app.add_api_route("/test/http-400", _raise(HTTPException(400, "parse error")))
+    with server:
+        wait_ready(server.url)
         yield server.url
 
 
@@ -284,7 +304,38 @@ def test_declared_length_over_the_limit_is_refused_before_reading(url):
     assert ErrorBody.model_validate_json(body).error.code == "body_too_large"
 
 
+def test_a_bug_is_a_json_500_naming_the_exception_type_only(url):
+    response = httpx.get(url + "/test/bug")
+    check_error(response, 500, "internal_error")
+    assert response.json()["error"]["message"] == "internal error (RuntimeError); see the server log"
+    assert "boom" not in response.text
+
+
+@pytest.mark.parametrize(
+    "path, status, code, message",
+    [("/test/http-409", 409, "invalid_request", "conflict here"), ("/test/http-502", 502, "internal_error",
+                                                                     "bad gateway here"),
+     ("/test/http-400", 400, "invalid_json", "the request body is not valid JSON")],
+)
+def test_an_unmapped_http_exception_keeps_its_status_in_the_contracts_shape(url, path, status, code, message):
+    response = httpx.get(url + path)
+    check_error(response, status, code)
+    assert response.json()["error"]["message"] == message
+    if status == 502:
+        assert response.headers["x-up"] == "1"  # its headers are kept
+
+
+def test_the_schema_documents_each_status_with_its_codes(url):
+    paths = httpx.get(url + "/openapi.json").json()["paths"]
+    responses = paths["/plan"]["post"]["responses"]
+    for status in ("400", "404", "408", "413", "415", "422", "500", "503", "504"):
+        assert responses[status]["description"] == "error codes: " + ", ".join(ERROR_CODES[int(status)])
+        schema = responses[status]["content"]["application/json"]["schema"]
+        assert schema == {"$ref": "#/components/schemas/ErrorBody"}
+    assert set(paths["/health"]["get"]["responses"]) == {"200", "500", "503"}
+
+
 def test_no_request_in_the_corpus_produced_a_500(url):
     metrics = httpx.get(url + "/metrics").text
-    assert 'status="500"' not in metrics
+    assert 'route="/plan",status="500"' not in metrics
     assert 'status="400"' in metrics and 'status="422"' in metrics

@@ -61,6 +61,22 @@ def metric(url: str, prefix: str) -> float:
 # -- the API key ------------------------------------------------------------------------------------------------
 
 
+def test_the_guard_applies_every_setting_it_was_given(url):
+    """First in the module on purpose: mutation testing maps the Guard's construction (at the fixture's set-up) to
+    the first test only, so this one checks each setting."""
+    assert httpx.post(url + "/plan", json=plan_body()).status_code == 401  # api_key
+    assert httpx.post(url + "/plan", json=plan_body(), headers=AUTH).status_code == 200
+    assert httpx.post(url + "/plan", content=_padded(MAX_BODY + 1),  # max_body_bytes
+                      headers={**AUTH, "Content-Type": "application/json"}).status_code == 413
+    assert httpx.post(url + "/plan", content=_padded(MAX_BODY),
+                      headers={**AUTH, "Content-Type": "application/json"}).status_code == 200
+    label = 'apivot_requests_total{planner="",route="/health",status="200"}'  # on_response
+    before = metric(url, label)
+    httpx.get(url + "/health")
+    assert metric(url, label) == before + 1
+
+
+
 @pytest.mark.parametrize(
     "authorization",
     [f"Bearer {KEY}", f"bearer {KEY}", f"BEARER {KEY}", f"Bearer  {KEY}", f"Bearer \t{KEY}"],
