@@ -230,6 +230,7 @@ def main() -> None:
         "rss_end_mb": round(rss_end, 1),
         "rss_peak_mb": round(max([rss_start, rss_end, *(mb for _, mb in soak.rss)]), 1),
         "rss_end_over_warm": round(rss_end / rss_warm, 3),
+        "rss_by_minute_mb": [round(mb, 1) for t, mb in soak.rss if int(t) % 60 == 0],
         "p95_ms_alone": round(p95(alone_ms), 1),
         "p95_ms_valid": round(p95(soak.valid_ms), 1),
         "p95_ratio_load_over_alone": round(p95(soak.valid_ms) / p95(alone_ms), 2),

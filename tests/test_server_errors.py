@@ -72,6 +72,20 @@ def png_header_only(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 16)) + chunk(b"IEND", b"")
 
 
+def test_the_app_answers_every_failure_in_the_contracts_shape(url, caplog):
+    """First in the module on purpose: mutation testing maps what runs while the app is built (the fixture's set-up:
+    handlers installed, the schema's error responses) to the first test only, so this one checks them."""
+    bug = httpx.get(url + "/test/bug")
+    assert bug.status_code == 500 and bug.json()["error"]["code"] == "internal_error"
+    assert "unhandled error on GET /test/bug" in caplog.text
+    conflict = httpx.get(url + "/test/http-409")
+    assert conflict.status_code == 409 and conflict.json()["error"] == {
+        "code": "invalid_request", "message": "conflict here", "field": None}
+    responses = httpx.get(url + "/openapi.json").json()["paths"]["/plan"]["post"]["responses"]
+    assert responses["422"]["description"] == "error codes: " + ", ".join(ERROR_CODES[422])
+    assert responses["500"]["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorBody"}
+
+
 NOISE = np.random.default_rng(0).integers(0, 256, (100, 100, 3), dtype=np.uint8)
 JSON = {"Content-Type": "application/json"}
 OBJ = {"name": "bowl_1", "point": [1, 2]}
@@ -271,6 +285,24 @@ def test_the_message_lists_eight_problems_and_counts_the_rest(url):
     message = response.json()["error"]["message"]
     assert message.count("objects.") == 8 and "objects.7.name" in message and "objects.8.name" not in message
     assert message.endswith("... and 3 more")
+
+
+def test_nine_problems_list_eight_and_count_one(url):
+    body = plan_body(objects=[{"name": f"o {i}", "point": [1, 1]} for i in range(9)])
+    message = httpx.post(url + "/plan", json=body).json()["error"]["message"]
+    assert message.count("objects.") == 8 and message.endswith("; ... and 1 more")
+
+
+@pytest.mark.parametrize(
+    "body, message",
+    [(plan_body(temprature=0.5), "temprature: unknown field"),
+     ({"image": "x", "objects": [OBJ]}, "goal: Field required"),
+     ([], "body: Input should be a valid dictionary"),
+     (plan_body(colour="red", n_arms=0), "n_arms: Input should be greater than or equal to 1; colour: unknown field")],
+    ids=["unknown", "missing", "not-an-object", "two-kinds"],
+)
+def test_each_problem_is_named_with_its_place_and_reason(url, body, message):
+    assert httpx.post(url + "/plan", json=body).json()["error"]["message"].startswith(message)
 
 
 def test_exactly_eight_problems_are_all_listed(url):
