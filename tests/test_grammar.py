@@ -289,3 +289,8 @@ def test_the_round_trip_numbers_steps_and_places_visual_thoughts_after_their_tex
 def test_the_prompt_lists_the_signatures_of_the_offered_ops():
     assert format_actions_for_prompt() == "open(obj), pick(obj), place(obj, target, u, v)"
     assert format_actions_for_prompt(["place", "pick"]) == "place(obj, target, u, v), pick(obj)"
+
+
+def test_a_reference_visual_thought_has_sixteen_pads_unless_told():
+    trace = render_trace([ReferenceStep("look", True)], [], style="apivot")
+    assert trace.count("<|vt_pad|>") == 16 and visual_thought_span(16) in trace
