@@ -267,3 +267,16 @@ def test_a_key_no_client_could_send_is_refused_at_startup(key, problem):
     with pytest.raises(ValueError, match=problem) as refused:
         ServerConfig(api_key=key).validate()
     assert "secret" not in str(refused.value)  # the key itself is never echoed
+
+
+def test_a_client_that_disconnects_is_noticed_while_its_call_runs(tiny_checkpoint):
+    """``disconnected`` (the watcher every plan call runs) against a call long enough to outlive its client."""
+    from test_server_limits import LONG, _start_and_abandon, wait_for_in_flight
+
+    with serve(tiny_checkpoint) as model_server:
+        planner = httpx.get(model_server.url + "/planners").json()["default"]
+        conn = _start_and_abandon(model_server.url, plan_body(**LONG))
+        wait_for_in_flight(model_server.url, planner, 1)
+        conn.close()
+        assert wait_for_in_flight(model_server.url, planner, 0, timeout_s=10) < 3.0
+        assert httpx.get(model_server.url + "/health", timeout=5).status_code == 200  # the loop is not spinning
