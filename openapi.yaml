@@ -505,6 +505,7 @@ components:
             - adaptive
             - always
             - never
+            - oracle
           - type: 'null'
           title: Mode
         max_reasoning_tokens:
@@ -802,6 +803,7 @@ components:
           - adaptive
           - always
           - never
+          - oracle
           title: Mode
           default: adaptive
         max_new_tokens:
@@ -865,6 +867,19 @@ components:
           type: boolean
           title: Return Latents
           default: false
+        oracle_images:
+          anyOf:
+          - items:
+              type: string
+              minLength: 1
+            type: array
+            maxItems: 32
+            minItems: 1
+          - type: 'null'
+          title: Oracle Images
+          description: 'Mode oracle only: base64 PNG/JPEG future images; the i-th
+            visual thought''s pads take the planner''s own encoding of the i-th (a
+            privileged, ground-truth visual thought).'
       additionalProperties: false
       type: object
       required:
@@ -894,6 +909,7 @@ components:
           - adaptive
           - always
           - never
+          - oracle
           title: Mode
         seed:
           anyOf:
@@ -980,6 +996,11 @@ components:
           - type: string
           - type: 'null'
           title: Prompt Style
+        prompt_template:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Prompt Template
         hash:
           type: string
           title: Hash
@@ -1112,6 +1133,10 @@ components:
         visual_thoughts:
           type: integer
           title: Visual Thoughts
+          default: 0
+        oracle_visual_thoughts:
+          type: integer
+          title: Oracle Visual Thoughts
           default: 0
         answer_tokens:
           type: integer

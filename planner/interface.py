@@ -87,6 +87,9 @@ class Planner(ABC):
         *,
         deadline: Optional[float] = None,
         cancelled: Optional[threading.Event] = None,
+        oracle_images: Optional[list[Image.Image]] = None,
     ) -> PlanResult:
         """Plan for one observation. Must be deterministic for a given request and seed. ``deadline`` (monotonic
-        seconds) and ``cancelled`` are checked with ``check_deadline`` between units of work."""
+        seconds) and ``cancelled`` are checked with ``check_deadline`` between units of work.
+
+        ``oracle_images``: mode ``oracle``'s decoded future images (only model planners take that mode)."""

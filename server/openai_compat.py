@@ -115,6 +115,7 @@ def read_prompt(text: str) -> dict:
     except PromptParseError as exc:
         raise ApiError(422, "unrecognized_prompt", str(exc), field="messages") from None
     fields.pop("style")
+    fields.pop("template")
     # The prompt is text; the request model's numbers are strict, so the numerals are read here (a value that is
     # not a numeral stays text, and the model names its field).
     fields["n_arms"] = _numeral(fields["n_arms"])

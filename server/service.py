@@ -215,14 +215,20 @@ class PlannerService:
         arrival = time.perf_counter()
         call = _Call(deadline=time.monotonic() + self.config.request_timeout_s)
         worker = self.worker(request.planner)
-        worker.admit()  # before anything costly: a refused call never decodes its image
+        if request.mode == "oracle" and worker.info.kind != "model":
+            raise ApiError(422, "invalid_request", f"mode: planner {worker.planner.name!r} ({worker.info.kind}) has no "
+                           "visual thoughts; mode 'oracle' needs a model planner", field="mode")
+        worker.admit()  # before anything costly: a refused call never decodes its images
         watchers = [asyncio.ensure_future(disconnected()), asyncio.ensure_future(self._cut_off.wait())]
         try:
             try:
-                decoding = asyncio.get_running_loop().run_in_executor(
-                    self._decode_pool, decode_image, request.image, self.image_limits
-                )
-                image = await self._until_given_up(decoding, call, watchers)
+                image = await self._until_given_up(self._decode(request.image, "image"), call, watchers)
+                oracle_images = None
+                if request.oracle_images:
+                    oracle_images = [
+                        await self._until_given_up(self._decode(data, f"oracle_images.{i}"), call, watchers)
+                        for i, data in enumerate(request.oracle_images)
+                    ]
             except BaseException:
                 worker.release()  # its job never ran
                 raise
@@ -231,7 +237,8 @@ class PlannerService:
             def job() -> _Done:
                 started = time.perf_counter()
                 check_deadline(call.deadline, call.cancelled)  # given up on while it waited: the worker moves on
-                result = worker.planner.plan(request, image, deadline=call.deadline, cancelled=call.cancelled)
+                result = worker.planner.plan(request, image, deadline=call.deadline, cancelled=call.cancelled,
+                                             oracle_images=oracle_images)
                 return _Done(started, result)
 
             try:
@@ -270,6 +277,10 @@ class PlannerService:
         )
         self.metrics.observe_plan(worker.planner.name, result.usage, total_s, queue_s)
         return response
+
+    def _decode(self, data: str, field: str) -> asyncio.Future:
+        """Decode one of the request's images in the bounded pool."""
+        return asyncio.get_running_loop().run_in_executor(self._decode_pool, decode_image, data, self.image_limits, field)
 
     def _deadline_exceeded(self) -> ApiError:
         return ApiError(

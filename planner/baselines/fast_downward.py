@@ -200,6 +200,7 @@ class FastDownwardPlanner(Planner):
         *,
         deadline: Optional[float] = None,
         cancelled: Optional[threading.Event] = None,
+        oracle_images: Optional[list[Image.Image]] = None,
     ) -> PlanResult:
         check_deadline(deadline, cancelled)
         started = time.perf_counter()

@@ -60,6 +60,7 @@ class RandomPlanner(Planner):
         *,
         deadline: Optional[float] = None,
         cancelled: Optional[threading.Event] = None,
+        oracle_images: Optional[list[Image.Image]] = None,
     ) -> PlanResult:
         check_deadline(deadline, cancelled)
         started = time.perf_counter()
