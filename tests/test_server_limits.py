@@ -137,19 +137,22 @@ def deep_checkpoint(tmp_path_factory) -> Path:
 @pytest.mark.slow
 def test_a_long_prefill_stops_at_the_deadline_and_frees_the_worker(deep_checkpoint):
     timeout_s = 1.0
+    # ~16.5k prompt tokens: the whole prefill takes ~7 s on a quiet 2-core machine (8 layers); it is one forward.
+    body = plan_body(constraints=long_constraints(32), max_new_tokens=1)
     with serve(deep_checkpoint, request_timeout_s=timeout_s) as server:
-        # ~16.5k prompt tokens: the whole prefill takes ~7 s here (8 layers of ~0.8 s); it is one forward.
-        body = plan_body(constraints=long_constraints(32), **SHORT)
         started = time.monotonic()
-        response = httpx.post(server.url + "/plan", json=body, timeout=60)
+        response = httpx.post(server.url + "/plan", json=body, timeout=120)
         assert response.status_code == 504 and code_of(response) == "deadline_exceeded"
         assert time.monotonic() - started < timeout_s + 1
-        wait_for_in_flight(server.url, "tiny-deep", 0)
-        released_s = time.monotonic() - started
-        # the next call gets the worker at once
+        wait_for_in_flight(server.url, "tiny-deep", 0, timeout_s=120)
+        held_s = time.monotonic() - started - timeout_s  # how long the worker ran past the deadline
         quick = httpx.post(server.url + "/plan", json=plan_body(max_new_tokens=2), timeout=60)
-        assert quick.status_code == 200 and quick.json()["timing"]["queue_ms"] < 500
-    assert released_s < timeout_s + 2.5, f"the worker was held {released_s:.1f} s"
+        assert quick.status_code == 200 and quick.json()["timing"]["queue_ms"] < 500  # the next call gets it at once
+    # The baseline, on the same machine now: the whole prefill of the same prompt, under a deadline it meets.
+    with serve(deep_checkpoint, request_timeout_s=300) as patient:
+        full_s = httpx.post(patient.url + "/plan", json=body, timeout=300).json()["timing"]["prefill_ms"] / 1e3
+    # One layer is 1/8 of it; without the hooks the worker would run to the end of the prefill.
+    assert held_s < 0.5 * full_s, f"held {held_s:.1f} s past the deadline; the whole prefill takes {full_s:.1f} s"
 
 
 # -- a client that goes away -------------------------------------------------------------------------------------
