@@ -91,7 +91,7 @@ def _in_flight(url: str, planner: str) -> float:
 
 
 def test_a_full_queue_is_a_503_with_retry_after_and_the_deadline_a_504(tiny_checkpoint):
-    timeout_s = 3.0
+    timeout_s = 6.0  # the long call holds the slot this long: the patient client below must meet a full queue
     with serve(tiny_checkpoint, queue_size=1, request_timeout_s=timeout_s) as server:
         planner = httpx.get(server.url + "/planners").json()["default"]
         long_call = {}
