@@ -6,6 +6,7 @@ first item; ``planner.decoding`` writes the trace; ``planner.grammar`` parses it
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 from typing import Optional
@@ -16,9 +17,9 @@ from PIL import Image
 from apivot_client.models import PRIMITIVE_OPS, PlannerInfo, PlanRequest, SceneObject, Usage
 
 from .decoding import DecodeOutput, DecodeSettings, Decoder
+from .errors import PlanRequestError, PromptTooLong
 from .grammar import parse_output
-from .interface import Planner, PlanResult
-from .errors import PlanRequestError
+from .interface import Planner, PlanResult, check_deadline
 from .latent import encode_latent, encode_visual_targets
 from .manifest import Manifest, content_hash
 from .modeling import PlannerModel, load_planner_model
@@ -29,9 +30,17 @@ class ModelPlanner(Planner):
     kind = "model"
 
     def __init__(
-        self, name: str, checkpoint_dir: Path, manifest: Manifest, bundle: PlannerModel, *, compile_decode: bool = False
+        self,
+        name: str,
+        checkpoint_dir: Path,
+        manifest: Manifest,
+        bundle: PlannerModel,
+        *,
+        compile_decode: bool = False,
+        max_prompt_tokens: Optional[int] = None,
     ):
         self.name = name
+        self.max_prompt_tokens = max_prompt_tokens
         self.checkpoint_dir = checkpoint_dir
         self.manifest = manifest
         self.bundle = bundle
@@ -60,17 +69,26 @@ class ModelPlanner(Planner):
         allow_download: bool = False,
         compile_decode: bool = False,
         attn_implementation: Optional[str] = None,
+        max_prompt_tokens: Optional[int] = None,
     ) -> "ModelPlanner":
         """Load a model checkpoint; nothing is downloaded unless ``allow_download``. ``device`` / ``dtype``: as
         ``planner.modeling.select_device`` reads them; ``attn_implementation``: transformers' attention kernel;
-        ``compile_decode``: compile the decode step at ``warmup`` (see ``planner.decoding``)."""
+        ``compile_decode``: compile the decode step at ``warmup`` (see ``planner.decoding``); ``max_prompt_tokens``:
+        see ``prompt_token_limit``."""
         checkpoint_dir = Path(checkpoint_dir)
         manifest = manifest or Manifest.load(checkpoint_dir)
         bundle = load_planner_model(
             checkpoint_dir, manifest, device=device, dtype=dtype, allow_download=allow_download,
             attn_implementation=attn_implementation,
         )
-        return cls(name or manifest.name, checkpoint_dir, manifest, bundle, compile_decode=compile_decode)
+        return cls(
+            name or manifest.name,
+            checkpoint_dir,
+            manifest,
+            bundle,
+            compile_decode=compile_decode,
+            max_prompt_tokens=max_prompt_tokens,
+        )
 
     def info(self) -> PlannerInfo:
         return self._info
@@ -84,8 +102,9 @@ class ModelPlanner(Planner):
             objects=[SceneObject(name="bowl_1", point=(500, 500)), SceneObject(name="minifridge_1", point=(800, 400))],
             max_new_tokens=4,
         )
-        self.decoder.warmup(self.decoder.encode_prompt(Image.new("RGB", (64, 64)), self.prompt(request)))
-        self.plan(request, Image.new("RGB", (64, 64)))
+        batch = self.decoder.encode_prompt(Image.new("RGB", (64, 64)), self.prompt(request))
+        self.decoder.warmup(batch)
+        self._result(request, self.decoder.decode(batch, settings_for(request)), 0.0)  # whatever max_prompt_tokens is
 
     def prompt(self, request: PlanRequest) -> str:
         return build_prompt(
@@ -98,13 +117,39 @@ class ModelPlanner(Planner):
             template=self.bundle.prompt_template,  # type: ignore[arg-type]
         )
 
-    def plan(self, request: PlanRequest, image: Image.Image, *, deadline: Optional[float] = None,
-             oracle_images: Optional[list[Image.Image]] = None) -> PlanResult:
+    @property
+    def context_tokens(self) -> int:
+        return self.bundle.model.config.text_config.max_position_embeddings
+
+    def prompt_token_limit(self, request: PlanRequest) -> int:
+        """The most prompt tokens (image tokens included) a request may bring: ``max_prompt_tokens`` when set, else
+        the model's context less the request's generation budget (``max_new_tokens``)."""
+        if self.max_prompt_tokens is not None:
+            return self.max_prompt_tokens
+        return self.context_tokens - request.max_new_tokens
+
+    def plan(
+        self,
+        request: PlanRequest,
+        image: Image.Image,
+        *,
+        deadline: Optional[float] = None,
+        cancelled: Optional[threading.Event] = None,
+        oracle_images: Optional[list[Image.Image]] = None,
+    ) -> PlanResult:
         started = time.perf_counter()
         batch = self.decoder.encode_prompt(image, self.prompt(request))
+        check_deadline(deadline, cancelled)
+        prompt_tokens, limit = int(batch["input_ids"].shape[1]), self.prompt_token_limit(request)
+        if prompt_tokens > limit:  # before any forward: the prefill's cost grows with the square of the length
+            raise PromptTooLong(
+                f"the prompt is {prompt_tokens} tokens (image included), over this planner's limit of {limit}; "
+                "send fewer or shorter constraints and objects, or a smaller max_new_tokens"
+            )
         oracle_latents = self.oracle_latents(oracle_images) if request.mode == "oracle" else None
         preprocess_ms = (time.perf_counter() - started) * 1e3
-        out = self.decoder.decode(batch, settings_for(request), deadline=deadline, oracle_latents=oracle_latents)
+        out = self.decoder.decode(batch, settings_for(request), deadline=deadline, cancelled=cancelled,
+                                  oracle_latents=oracle_latents)
         return self._result(request, out, preprocess_ms)
 
     def oracle_latents(self, images: Optional[list[Image.Image]]) -> torch.Tensor:

@@ -5,6 +5,7 @@ No input may produce a 500. The server here has small limits so that each limit 
 
 import base64
 import io
+import json
 import socket
 import struct
 import zlib
@@ -16,18 +17,38 @@ from PIL import Image
 
 from apivot_client.models import ErrorBody
 
-from test_server_common import RANDOM_CHECKPOINT, plan_body, png_bytes, serve
+from fastapi import HTTPException
+
+from server.background import BackgroundServer
+from server.config import CheckpointSpec, ServerConfig
+from server.errors import ERROR_CODES
+
+from test_server_common import RANDOM_CHECKPOINT, plan_body, png_b64, png_bytes, wait_ready
 
 MAX_BODY = 200_000
 MAX_IMAGE_BYTES = 20_000
 MAX_PIXELS = 100_000
 
 
+def _raise(exc: Exception):
+    async def route():
+        raise exc
+
+    return route
+
+
 @pytest.fixture(scope="module")
 def url():
-    with serve(
-        RANDOM_CHECKPOINT, max_body_bytes=MAX_BODY, max_image_bytes=MAX_IMAGE_BYTES, max_image_pixels=MAX_PIXELS
-    ) as server:
+    config = ServerConfig(checkpoints=[CheckpointSpec.parse(str(RANDOM_CHECKPOINT))], max_body_bytes=MAX_BODY,
+                          max_image_bytes=MAX_IMAGE_BYTES, max_image_pixels=MAX_PIXELS)
+    server = BackgroundServer(config)
+    # Routes that fail the way only a bug (or a third-party component) can, to check the handlers' fallbacks.
+    server.app.add_api_route("/test/bug", _raise(RuntimeError("boom")))
+    server.app.add_api_route("/test/http-409", _raise(HTTPException(409, "conflict here")))
+    server.app.add_api_route("/test/http-502", _raise(HTTPException(502, "bad gateway here", headers={"X-Up": "1"})))
+    server.app.add_api_route("/test/http-400", _raise(HTTPException(400, "parse error")))
+    with server:
+        wait_ready(server.url)
         yield server.url
 
 
@@ -51,6 +72,20 @@ def png_header_only(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 16)) + chunk(b"IEND", b"")
 
 
+def test_the_app_answers_every_failure_in_the_contracts_shape(url, caplog):
+    """First in the module on purpose: mutation testing maps what runs while the app is built (the fixture's set-up:
+    handlers installed, the schema's error responses) to the first test only, so this one checks them."""
+    bug = httpx.get(url + "/test/bug")
+    assert bug.status_code == 500 and bug.json()["error"]["code"] == "internal_error"
+    assert "unhandled error on GET /test/bug" in caplog.text
+    conflict = httpx.get(url + "/test/http-409")
+    assert conflict.status_code == 409 and conflict.json()["error"] == {
+        "code": "invalid_request", "message": "conflict here", "field": None}
+    responses = httpx.get(url + "/openapi.json").json()["paths"]["/plan"]["post"]["responses"]
+    assert responses["422"]["description"] == "error codes: " + ", ".join(ERROR_CODES[422])
+    assert responses["500"]["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorBody"}
+
+
 NOISE = np.random.default_rng(0).integers(0, 256, (100, 100, 3), dtype=np.uint8)
 JSON = {"Content-Type": "application/json"}
 OBJ = {"name": "bowl_1", "point": [1, 2]}
@@ -68,6 +103,12 @@ CASES = [
     ("json-string", dict(content=b'"plan"', headers=JSON), 422, "invalid_request", None),
     ("empty-body", dict(content=b"", headers=JSON), 422, "missing_field", None),
     ("no-content-type", dict(content=b'{"goal": "x"}'), 415, "unsupported_media_type", None),
+    ("valid-body-no-content-type", dict(content=json.dumps(plan_body()).encode()), 415, "unsupported_media_type",
+     None),
+    ("valid-body-as-text-plain", dict(content=json.dumps(plan_body()).encode(), headers={"Content-Type": "text/plain"}),
+     415, "unsupported_media_type", None),
+    ("valid-body-json-lookalike", dict(content=json.dumps(plan_body()).encode(),
+                                       headers={"Content-Type": "text/json+x"}), 415, "unsupported_media_type", None),
     ("text-plain", dict(content=b'{"goal": "x"}', headers={"Content-Type": "text/plain"}), 415,
      "unsupported_media_type", None),
     ("form", dict(data={"goal": "x"}), 415, "unsupported_media_type", None),
@@ -96,6 +137,18 @@ CASES = [
      422, "invalid_request", "objects.0.point.0"),
     ("n-arms-zero", dict(json=plan_body(n_arms=0)), 422, "invalid_request", "n_arms"),
     ("n-arms-huge", dict(json=plan_body(n_arms=10**12)), 422, "invalid_request", "n_arms"),
+    # strict wire types: no lax coercion of floats, booleans or strings into integers and back
+    ("n-arms-a-float", dict(json=plan_body(n_arms=2.0)), 422, "invalid_request", "n_arms"),
+    ("n-arms-a-string", dict(json=plan_body(n_arms="2")), 422, "invalid_request", "n_arms"),
+    ("step-false", dict(json=plan_body(step=False)), 422, "invalid_request", "step"),
+    ("max-new-tokens-a-float", dict(json=plan_body(max_new_tokens=16.0)), 422, "invalid_request", "max_new_tokens"),
+    ("seed-a-float", dict(json=plan_body(seed=3.0)), 422, "invalid_request", "seed"),
+    ("seed-true", dict(json=plan_body(seed=True)), 422, "invalid_request", "seed"),
+    ("return-latents-one", dict(json=plan_body(return_latents=1)), 422, "invalid_request", "return_latents"),
+    ("temperature-a-string", dict(json=plan_body(temperature="0.5")), 422, "invalid_request", "temperature"),
+    ("temperature-true", dict(json=plan_body(temperature=True)), 422, "invalid_request", "temperature"),
+    ("point-a-string", dict(json=plan_body(objects=[{"name": "bowl_1", "point": ["1", 2]}])), 422, "invalid_request",
+     "objects.0.point.0"),
     ("temperature-negative", dict(json=plan_body(temperature=-1)), 422, "invalid_request", "temperature"),
     ("temperature-infinite", dict(content=b'{"goal":"g","image":"x","objects":[{"name":"a_1","point":[1,1]}],'
                                   b'"temperature":1e400}', headers=JSON), 422, "invalid_request", "temperature"),
@@ -129,11 +182,12 @@ CASES = [
     ("image-over-byte-limit", dict(json=plan_body(image=b64(encoded(Image.fromarray(NOISE), "PNG")))), 400,
      "image_too_large", "image"),
     ("image-zero-width", dict(json=plan_body(image=b64(png_header_only(0, 10)))), 400, "invalid_image", "image"),
+    # the model's processor cannot resize an image whose sides differ more than 200 times
+    ("image-300x1", dict(json=plan_body(image=png_b64((300, 1)))), 400, "invalid_image", "image"),
+    ("image-16x4000", dict(json=plan_body(image=png_b64((16, 4000)))), 400, "invalid_image", "image"),
     # routing
     ("unknown-planner", dict(json=plan_body(planner="gpt-9")), 404, "unknown_planner", "planner"),
     ("body-over-limit", dict(json=plan_body(goal="x", constraints=["y" * 400] * 600)), 413, "body_too_large", None),
-    ("chunked-body-over-limit", dict(content=(b"x" * 50_000 for _ in range(6)), headers=JSON), 413, "body_too_large",
-     None),
 ]
 
 WRONG_ROUTES = [
@@ -184,6 +238,85 @@ def test_unusual_but_valid_png_is_accepted(url, image):
     assert httpx.post(url + "/plan", json=plan_body(image=b64(encoded(image, "PNG")))).status_code == 200
 
 
+@pytest.mark.parametrize("size", [(200, 1), (1, 200), (4000, 20)], ids=["200x1", "1x200", "4000x20"])
+def test_an_aspect_ratio_up_to_200_is_accepted(url, size):
+    assert httpx.post(url + "/plan", json=plan_body(image=png_b64(size))).status_code == 200
+
+
+@pytest.mark.parametrize(
+    "content_type", ["application/json", "application/json; charset=utf-8", "Application/JSON",
+                     "application/vnd.apivot+json", "application/json ;charset=utf-8"]
+)
+def test_json_media_types_with_parameters_are_accepted(url, content_type):
+    response = httpx.post(url + "/plan", content=json.dumps(plan_body()).encode(), headers={"Content-Type": content_type})
+    assert response.status_code == 200, response.text
+
+
+@pytest.fixture
+def chunked_body():
+    """A fresh chunked upload of 300 kB (over MAX_BODY) for each test: a generator is used up by one request."""
+    return (b"x" * 50_000 for _ in range(6))
+
+
+def test_a_chunked_body_over_the_limit_is_a_413(url, chunked_body):
+    check_error(httpx.post(url + "/plan", content=chunked_body, headers=JSON), 413, "body_too_large")
+
+
+def _body_of_size(size: int) -> bytes:
+    """A valid plan body padded (with whitespace, still valid JSON) to exactly ``size`` bytes."""
+    body = json.dumps(plan_body()).encode()
+    return body + b" " * (size - len(body))
+
+
+@pytest.mark.parametrize("chunked", [False, True], ids=["content-length", "chunked"])
+def test_a_body_of_exactly_the_limit_is_read_and_one_byte_more_is_a_413(url, chunked):
+    def send(body: bytes) -> httpx.Response:
+        content = (body[i : i + 40_000] for i in range(0, len(body), 40_000)) if chunked else body
+        return httpx.post(url + "/plan", content=content, headers=JSON)
+
+    assert send(_body_of_size(MAX_BODY)).status_code == 200
+    check_error(send(_body_of_size(MAX_BODY + 1)), 413, "body_too_large")
+
+
+def test_the_message_lists_eight_problems_and_counts_the_rest(url):
+    body = plan_body(objects=[{"name": f"o {i}", "point": [1, 1]} for i in range(11)])
+    response = httpx.post(url + "/plan", json=body)
+    check_error(response, 422, "invalid_request", "objects.0.name")
+    message = response.json()["error"]["message"]
+    assert message.count("objects.") == 8 and "objects.7.name" in message and "objects.8.name" not in message
+    assert message.endswith("... and 3 more")
+
+
+def test_nine_problems_list_eight_and_count_one(url):
+    body = plan_body(objects=[{"name": f"o {i}", "point": [1, 1]} for i in range(9)])
+    message = httpx.post(url + "/plan", json=body).json()["error"]["message"]
+    assert message.count("objects.") == 8 and message.endswith("; ... and 1 more")
+
+
+@pytest.mark.parametrize(
+    "body, message",
+    [(plan_body(temprature=0.5), "temprature: unknown field"),
+     ({"image": "x", "objects": [OBJ]}, "goal: Field required"),
+     ([], "body: Input should be a valid dictionary"),
+     (plan_body(colour="red", n_arms=0), "n_arms: Input should be greater than or equal to 1; colour: unknown field")],
+    ids=["unknown", "missing", "not-an-object", "two-kinds"],
+)
+def test_each_problem_is_named_with_its_place_and_reason(url, body, message):
+    assert httpx.post(url + "/plan", json=body).json()["error"]["message"].startswith(message)
+
+
+def test_exactly_eight_problems_are_all_listed(url):
+    body = plan_body(objects=[{"name": f"o {i}", "point": [1, 1]} for i in range(8)])
+    message = httpx.post(url + "/plan", json=body).json()["error"]["message"]
+    assert message.count("objects.") == 8 and "more" not in message
+
+
+def test_a_405_names_the_allowed_methods(url):
+    response = httpx.get(url + "/plan")
+    check_error(response, 405, "method_not_allowed")
+    assert response.headers["allow"] == "POST"
+
+
 def test_jpeg_is_accepted(url):
     assert httpx.post(url + "/plan", json=plan_body(image=b64(encoded(Image.fromarray(NOISE[:50]), "JPEG")))).status_code == 200
 
@@ -203,7 +336,38 @@ def test_declared_length_over_the_limit_is_refused_before_reading(url):
     assert ErrorBody.model_validate_json(body).error.code == "body_too_large"
 
 
+def test_a_bug_is_a_json_500_naming_the_exception_type_only(url):
+    response = httpx.get(url + "/test/bug")
+    check_error(response, 500, "internal_error")
+    assert response.json()["error"]["message"] == "internal error (RuntimeError); see the server log"
+    assert "boom" not in response.text
+
+
+@pytest.mark.parametrize(
+    "path, status, code, message",
+    [("/test/http-409", 409, "invalid_request", "conflict here"), ("/test/http-502", 502, "internal_error",
+                                                                     "bad gateway here"),
+     ("/test/http-400", 400, "invalid_json", "the request body is not valid JSON")],
+)
+def test_an_unmapped_http_exception_keeps_its_status_in_the_contracts_shape(url, path, status, code, message):
+    response = httpx.get(url + path)
+    check_error(response, status, code)
+    assert response.json()["error"]["message"] == message
+    if status == 502:
+        assert response.headers["x-up"] == "1"  # its headers are kept
+
+
+def test_the_schema_documents_each_status_with_its_codes(url):
+    paths = httpx.get(url + "/openapi.json").json()["paths"]
+    responses = paths["/plan"]["post"]["responses"]
+    for status in ("400", "404", "408", "413", "415", "422", "500", "503", "504"):
+        assert responses[status]["description"] == "error codes: " + ", ".join(ERROR_CODES[int(status)])
+        schema = responses[status]["content"]["application/json"]["schema"]
+        assert schema == {"$ref": "#/components/schemas/ErrorBody"}
+    assert set(paths["/health"]["get"]["responses"]) == {"200", "500", "503"}
+
+
 def test_no_request_in_the_corpus_produced_a_500(url):
     metrics = httpx.get(url + "/metrics").text
-    assert 'status="500"' not in metrics
+    assert 'route="/plan",status="500"' not in metrics
     assert 'status="400"' in metrics and 'status="422"' in metrics

@@ -29,7 +29,7 @@ from peft import LoraConfig, PeftModel, get_peft_model
 from torch import nn
 
 from planner.latent import ProjectionHead, ProjectionHeadConfig, load_projection_head, save_projection_head
-from planner.manifest import MANIFEST_NAME, Manifest, ManifestError, resolve_ref
+from planner.manifest import MANIFEST_NAME, Manifest, ManifestError, resolve_ref, write_hashes
 from planner.modeling import (
     ImageTextProcessor,
     VisualThoughtTokenIds,
@@ -468,6 +468,7 @@ def save_stage_result(
         visual_target_size=config.visual_target_size,
         notes=notes,
     ).save(tmp)
+    write_hashes(tmp)
     if folder.exists():
         shutil.rmtree(folder)
     tmp.rename(folder)
