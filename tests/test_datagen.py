@@ -224,7 +224,10 @@ def test_the_adaptive_share_lands_within_three_points_on_200_examples(tmp_path):
     for share in (0.75, 0.5, 0.25):
         stats = write_variant(out, out, VariantConfig(modality=ModalityPolicy("adaptive", share=share)))
         assert stats["n_examples"] == 200
-        assert abs(stats["visual_thought_share"] - share) <= 0.03, stats["modality"]
+        # Only steps whose text names a constraint can carry a thought: the share is capped at their fraction.
+        by_type = stats["counts"]["steps_by_constraint_type"]
+        constrained = 1 - (by_type.get("symbolic_precondition", 0) + by_type.get("unconstrained", 0)) / stats["n_steps"]
+        assert abs(stats["visual_thought_share"] - min(share, constrained)) <= 0.03, stats["modality"]
         assert stats["modality"]["target_share"] == share and stats["modality"]["threshold"] is not None
         assert stats["visual_thought_share_by_constraint_type"]["symbolic_precondition"] == 0.0
 
