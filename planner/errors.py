@@ -1,14 +1,9 @@
-"""Errors a planner raises when the request itself is at fault (the server answers 422 naming the field)."""
+"""Errors a planner raises when the request itself is at fault (the server answers 422 naming the field).
+
+The class belongs to the contract (``apivot_client.errors``), since the task language there raises it too."""
 
 from __future__ import annotations
 
+from apivot_client.errors import PlanRequestError
 
-class PlanRequestError(ValueError):
-    """The request cannot be planned for as written; ``field`` names the request field at fault."""
-
-    field: str | None = None
-
-    def __init__(self, message: str, field: str | None = None):
-        super().__init__(message)
-        if field is not None:
-            self.field = field
+__all__ = ["PlanRequestError"]

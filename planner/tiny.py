@@ -36,7 +36,7 @@ from .latent import ProjectionHead, ProjectionHeadConfig, save_projection_head
 from .manifest import Manifest, VisualThoughtTokens
 from .modeling import ImageTextProcessor, init_visual_thought_rows, visual_thought_token_ids
 from .prompts import build_prompt
-from .task_language import Fact, Goal
+from apivot_client.task_language import Fact, Goal
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "tiny-qwen3vl.json"
 UNTRAINED_NOTE = (

@@ -6,7 +6,7 @@ The API others build on (evaluation, dataset generation) is small and kept stabl
     instance = make_instance("containment/id", index=0, seed=0)   # deterministic; only solvable instances exist
     # SUITES: containment/{train,id,long_horizon,complex}, sorting/{train,id,long_horizon,complex},
     #         storing_leftovers/id
-    # TaskInstance: suite, family, split, index, seed, goal (planner.task_language.Goal), scene (SceneSpec: all that
+    # TaskInstance: suite, family, split, index, seed, goal (apivot_client.task_language.Goal), scene (SceneSpec: all that
     #   rebuilds the world), occupancy_ratio, n_prerequisites, sorting_regime ("both_valid" | "one_valid" | None),
     #   reference_plan (the expert's plan from the start), attempt, n_arms; to_dict() / from_dict() for JSON.
 

@@ -31,7 +31,7 @@ import pybullet as p
 from apivot_client.models import Action, SceneObject
 from PIL import Image
 
-from planner.task_language import Fact, Goal, category
+from apivot_client.task_language import Fact, Goal, category
 
 from .assets import object_urdf, scenery_urdf
 from .camera import Camera
@@ -59,7 +59,7 @@ class Observation:
     segmentation: np.ndarray  # (H, W) int32 pybullet body id, -1 for background
     camera: Camera
     objects: list[SceneObject]  # visible (and held) objects, centre projected, 0-1000
-    constraints: list[str]  # planner.task_language fact lines
+    constraints: list[str]  # apivot_client.task_language fact lines
     goal: str
     n_arms: int
     body_names: dict[int, str] = field(default_factory=dict)  # segmentation id -> object name

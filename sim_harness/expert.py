@@ -21,7 +21,7 @@ from typing import Optional, Sequence
 
 from apivot_client.models import Action
 
-from planner.task_language import category
+from apivot_client.task_language import category
 
 from . import geometry
 from .env import KitchenEnv

@@ -16,7 +16,7 @@ from typing import Callable, Literal, Optional
 import numpy as np
 from apivot_client.models import Action
 
-from planner.task_language import Family, Goal
+from apivot_client.task_language import Family, Goal
 
 from . import geometry
 from .geometry import Footprint, Region

@@ -14,7 +14,7 @@ from apivot_client.models import PlanRequest
 from planner.baselines.fast_downward import FastDownwardPlanner
 from planner.manifest import Manifest, ManifestError, content_hash
 from planner.registry import load_planner
-from planner.task_language import GoalParseError, category
+from apivot_client.task_language import GoalParseError, category
 from sim_harness.env import KitchenEnv
 from sim_harness.expert import ExpertPlanner
 from sim_harness.scene import distractor

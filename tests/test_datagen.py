@@ -235,7 +235,7 @@ def test_the_adaptive_share_lands_within_three_points_on_200_examples(tmp_path):
 def tight_scene(door_open: bool):
     """A big bowl on the counter and a fridge whose interior is filled with low boxes except for one square barely
     larger than the bowl."""
-    from planner.task_language import Goal
+    from apivot_client.task_language import Goal
     from sim_harness.scene import distractor, open_container
     from sim_harness.suites import hand_built
 

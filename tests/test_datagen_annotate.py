@@ -9,7 +9,7 @@ import pytest
 
 from apivot_client.models import Action
 from planner.grammar import ReferenceStep, parse_output, render_trace
-from planner.task_language import parse_goal
+from apivot_client.task_language import parse_goal
 from sim_harness.datagen.expand import StepView, TemplateExpander
 from sim_harness.datagen.modality import ModalityPolicy, assign, threshold_for_share
 from sim_harness.datagen.skeleton import PlacementMetrics, Subgoal, classify, pair_subgoal_actions

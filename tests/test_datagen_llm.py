@@ -15,7 +15,7 @@ import uvicorn
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from planner.task_language import parse_goal
+from apivot_client.task_language import parse_goal
 from sim_harness.datagen.expand import StepView, TemplateExpander
 from sim_harness.datagen.llm_expand import EXPANSION_PROMPT, LLMExpander, LLMExpanderConfig, build_prompt, validate_reply
 from sim_harness.datagen.skeleton import PlacementMetrics, Subgoal

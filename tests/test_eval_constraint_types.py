@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from planner.task_language import parse_goal
+from apivot_client.task_language import parse_goal
 from sim_harness.datagen.demonstrate import DemonstrationTask, demonstrate
 from sim_harness.datagen.expand import StepView, TemplateExpander
 from sim_harness.datagen.records import DemonstrationRecord

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from apivot_client.models import Action
 
-from planner.task_language import Goal, parse_fact
+from apivot_client.task_language import Goal, parse_fact
 from sim_harness import geometry
 from sim_harness.env import KitchenEnv
 from sim_harness.scene import CameraSpec, ObjectSpec, Primitive, SceneSpec, counter, distractor, food, minifridge

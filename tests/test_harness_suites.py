@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from planner.task_language import category, parse_goal
+from apivot_client.task_language import category, parse_goal
 from sim_harness.env import KitchenEnv
 from sim_harness.suites import SUITES, SuiteError, TaskInstance, make_instance
 

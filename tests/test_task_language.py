@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from planner.task_language import Fact, Goal, GoalParseError, category, format_list, parse_fact, parse_goal
+from apivot_client.task_language import Fact, Goal, GoalParseError, category, format_list, parse_fact, parse_goal
 
 name = st.from_regex(r"[a-z]{2,10}_[0-9]{1,2}", fullmatch=True)
 

@@ -5,6 +5,18 @@ from __future__ import annotations
 from typing import Optional
 
 
+class PlanRequestError(ValueError):
+    """A request that cannot be planned for as written (a planner raises it; the server answers 422 naming
+    ``field``, the request field at fault)."""
+
+    field: Optional[str] = None
+
+    def __init__(self, message: str, field: Optional[str] = None):
+        super().__init__(message)
+        if field is not None:
+            self.field = field
+
+
 class PlannerError(Exception):
     """Anything that kept a call from returning a response."""
 

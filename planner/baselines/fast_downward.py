@@ -2,7 +2,7 @@
 
 No neural model. Each request becomes a PDDL problem over ``fast_downward_domain.pddl``: the objects are the
 request's objects, the initial state is read from its ``constraints`` fact lines and the goal from its goal sentence
-(both through ``planner.task_language``, the forms the harness writes), so it sees the same symbolic facts every
+(both through ``apivot_client.task_language``, the forms the harness writes), so it sees the same symbolic facts every
 planner is told — the seed gives its Fast Downward the symbolic state inferred from the input (BLADE); here the
 harness states it. The problem is solved by Fast Downward with A* search and the LM-cut heuristic (the
 ``fast-downward-opt`` engine of ``up-fast-downward``, the real binary), through ``unified-planning``.
@@ -34,7 +34,7 @@ from apivot_client.models import PRIMITIVE_OPS, Action, InvalidAction, PlannerIn
 from planner.grammar import COORD_MAX, COORD_MIN, parse_output, render_trace
 from planner.interface import DeadlineExceeded, Planner, PlanResult, check_deadline
 from planner.manifest import Manifest, ManifestError, content_hash
-from planner.task_language import Goal, GoalParseError, category, parse_fact, parse_goal
+from apivot_client.task_language import Goal, GoalParseError, category, parse_fact, parse_goal
 
 from .random_planner import request_seed
 

@@ -23,7 +23,7 @@ from typing import Any, Iterable, Literal, Optional, Sequence
 
 from pydantic import TypeAdapter, ValidationError
 
-from planner.task_language import parse_goal
+from apivot_client.task_language import parse_goal
 from sim_harness.evaluation.runner import git_state
 
 from .examples import ExampleSlice, build_example, slices, step_views

@@ -14,7 +14,7 @@ from PIL import Image
 
 from apivot_client.models import Action
 from planner.grammar import format_action
-from planner.task_language import Goal
+from apivot_client.task_language import Goal
 
 from .dataset import IMAGES, write_atomic
 from .records import DemonstrationLine, DemonstrationRecord, SkippedRecord, StateRecord

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Protocol, Sequence
 
 from planner.grammar import PromptStyle
-from planner.task_language import Goal, category, format_list
+from apivot_client.task_language import Goal, category, format_list
 
 from .skeleton import Subgoal
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from planner.grammar import PromptStyle
-from planner.task_language import Goal, category
+from apivot_client.task_language import Goal, category
 
 from .expand import StepView, TemplateExpander
 

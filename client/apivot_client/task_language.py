@@ -1,7 +1,8 @@
-"""The task language every planner is told: goal sentences and symbolic fact lines.
+"""The task language every planner is told: goal sentences and symbolic fact lines (part of the /plan contract).
 
 The harness writes goals and the request's ``constraints`` in these forms; the prompts show them verbatim; the
-symbolic baseline (Fast Downward) parses them back. One module owns both directions so the forms cannot drift.
+symbolic baseline (Fast Downward) parses them back. One module owns both directions so the forms cannot drift; it
+lives with the contract so that the harness, the server's planners and any client read the same module.
 
 Goal sentences, one per task family:
 - containment:        ``Place bowl_1, bowl_2 and bowl_3 inside minifridge_1.``
