@@ -25,10 +25,17 @@ def _origin(s: Primitive) -> str:
     return f'<origin xyz="{x:.6f} {y:.6f} {z:.6f}" rpy="0 {pitch:.6f} {s.yaw:.6f}"/>'
 
 
-def _link(name: str, shapes: Iterable[Primitive], rgba: RGBA) -> str:
+Inertial = tuple[float, tuple[float, float, float]]  # mass (kg), centre of mass in the link frame
+
+_KINEMATIC: Inertial = (0.1, (0.0, 0.0, 0.0))  # the kinematic world never steps, so any mass does
+
+
+def _link(name: str, shapes: Iterable[Primitive], rgba: RGBA, inertial: Inertial = _KINEMATIC) -> str:
+    # The inertia tensor is left to pybullet, which computes it from the collision shapes and the mass.
+    mass, (cx, cy, cz) = inertial
     parts = [f'<link name="{name}">',
-             '<inertial><mass value="0.1"/><inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/>'
-             '</inertial>']
+             f'<inertial><origin xyz="{cx:.6f} {cy:.6f} {cz:.6f}"/><mass value="{mass:.6f}"/>'
+             '<inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial>']
     for i, s in enumerate(shapes):
         r, g, b, a = s.rgba or rgba
         parts.append(
@@ -38,14 +45,23 @@ def _link(name: str, shapes: Iterable[Primitive], rgba: RGBA) -> str:
         if s.collide:
             parts.append(f"<collision>{_origin(s)}<geometry>{_geometry(s)}</geometry></collision>")
     parts.append("</link>")
-    return "".join(parts)
+    return "\n".join(parts)  # one element a line: pybullet's URDF reader fails on lines near 9 kB
 
 
-def object_urdf(spec: ObjectSpec) -> str:
-    """One body; the minifridge gets a second link, its door, on a revolute joint."""
-    links = [_link("base", spec.shapes, spec.rgba)]
+def object_urdf(spec: ObjectSpec, inertial: Inertial = _KINEMATIC, door_fixed_at: Optional[float] = None) -> str:
+    """One body; the minifridge gets a second link, its door, on a revolute joint (or, with ``door_fixed_at``,
+    welded at that angle, as the settling simulation wants it)."""
+    links = [_link("base", spec.shapes, spec.rgba, inertial)]
     joints = []
-    if spec.door is not None:
+    if spec.door is not None and door_fixed_at is not None:
+        d = spec.door
+        links.append(_link("door", d.shapes, d.rgba))
+        hx, hy, hz = d.hinge
+        joints.append(
+            '<joint name="door_hinge" type="fixed"><parent link="base"/><child link="door"/>'
+            f'<origin xyz="{hx:.6f} {hy:.6f} {hz:.6f}" rpy="0 0 {d.axis_sign * door_fixed_at:.6f}"/></joint>'
+        )
+    elif spec.door is not None:
         d = spec.door
         links.append(_link("door", d.shapes, d.rgba))
         hx, hy, hz = d.hinge
@@ -54,7 +70,8 @@ def object_urdf(spec: ObjectSpec) -> str:
             f'<origin xyz="{hx:.6f} {hy:.6f} {hz:.6f}" rpy="0 0 0"/><axis xyz="0 0 {d.axis_sign:.1f}"/>'
             f'<limit lower="0" upper="{max(d.open_angle, 0.01) + 0.2:.6f}" effort="10" velocity="1"/></joint>'
         )
-    return f'<?xml version="1.0"?><robot name="{spec.name}">{"".join(links)}{"".join(joints)}</robot>'
+    body = "\n".join(links + joints)
+    return f'<?xml version="1.0"?>\n<robot name="{spec.name}">\n{body}\n</robot>'
 
 
 def scenery_urdf(shapes: Iterable[Primitive], rgba: Optional[RGBA] = None) -> str:

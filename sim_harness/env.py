@@ -35,11 +35,28 @@ from apivot_client.task_language import Fact, Goal, category
 
 from .assets import object_urdf, scenery_urdf
 from .camera import Camera
-from .geometry import Box2D, Footprint, Region
-from .scene import ObjectSpec, bounds_of, door_frame, footprint_of, fridge_keep_out
+from . import geometry, physics
+from .geometry import Box2D, Disk, Footprint, Rect, Region, Stadium
+from .scene import (
+    ObjectSpec,
+    bounds_of,
+    door_frame,
+    door_reach,
+    footprint_of,
+    fridge_keep_out,
+    mass_properties,
+    oriented_bounds,
+    underside,
+)
 
 PENETRATION_TOLERANCE = 0.001  # metres: a place that interpenetrates anything deeper than this fails
 REST_GAP = 0.0005  # metres between a landed object and its support
+CONTACT_TOL = 0.001  # metres: where the object's underside is this close to the surface below, it touches it
+CONTACT_RADIUS = 0.002  # metres: each touching sample stands for a patch this wide
+STABILITY_MARGIN = 0.008  # metres the centre of mass must lie inside the support region (half its depth if smaller)
+SWEEP_RESOLUTION = 1e-4  # metres of door travel below which the door-swing check stops subdividing
+COORD_RANGE = (0.0, 1000.0)  # the image frame of (u, v)
+TOPPLE_TOL = 0.005  # metres: a settled body whose shapes are this far from where an upright pose puts them tipped
 PARKED_Z = -50.0
 _MIN_VISIBLE_PIXELS_448 = 12  # pixels an object needs in a 448 x 448 image to count as visible
 
@@ -114,7 +131,9 @@ class KitchenEnv:
         self._hands: list[Optional[str]] = [None] * self.n_arms
         self._parents: dict[str, Optional[str]] = {o.name: o.parent for o in self.scene.objects}
         self._aabbs: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # per pose; dropped when a pose changes
-        self._sample_points = {o.name: self._footprint_points(o) for o in self.scene.objects if o.movable}
+        self._toppled: set[str] = set()  # while a settled state is judged: bodies no longer upright
+        self._samples = {o.name: self._underside_samples(o) for o in self.scene.objects if o.movable}
+        self._mass = {o.name: mass_properties(o) for o in self.scene.objects if o.movable}
 
     # -- lifecycle ---------------------------------------------------------------------------------------------
 
@@ -245,7 +264,7 @@ class KitchenEnv:
     def interior_bounds(self, name: str) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """World box of a container's interior (for disks, the box around the disk)."""
         spec = self._specs[name]
-        if spec.interior is None:
+        if spec.interior is None or name in self._toppled:
             return None
         it = spec.interior
         x, y, z, yaw = self._poses[name]
@@ -420,6 +439,35 @@ class KitchenEnv:
             return sorted_ok
         return sorted_ok and all(c not in held and self.inside(c, g.region) for c in g.containers)
 
+    def settled_success(self) -> tuple[bool, Optional[str]]:
+        """Whether the goal holds and still holds after the scene settles under simulation (``physics.settle``),
+        with why not; the state itself is left as it was (the world stays kinematic)."""
+        if not self.success():
+            return False, "the goal does not hold"
+        settled = physics.settle(self.scene, self._poses, self._doors, exclude=self.held())
+        before = {n: self._poses[n] for n in settled}
+        with self.snapshot():
+            for name, (position, quaternion) in settled.items():
+                yaw = p.getEulerFromQuaternion(quaternion)[2]
+                self._set_pose(name, (*position, yaw))
+                lo, hi = oriented_bounds(self._specs[name], position, quaternion)
+                upright_lo, upright_hi = self.aabb(name)
+                if max(np.abs(lo - upright_lo).max(), np.abs(hi - upright_hi).max()) > TOPPLE_TOL:
+                    self._toppled.add(name)
+                self._aabbs[name] = (lo, hi)
+            try:
+                if self.success():
+                    return True, None
+                g = self.goal
+                relevant = [n for n in (*g.objects, *g.containers) if n in settled]
+                what = [f"{n} tipped over" if n in self._toppled else
+                        f"{n} moved {100 * math.dist(before[n][:3], self._poses[n][:3]):.1f} cm" for n in relevant
+                        if n in self._toppled or math.dist(before[n][:3], self._poses[n][:3]) > 0.002]
+                return False, (f"the goal does not survive {physics.SETTLE_SECONDS:g} s of simulation"
+                               + (f": {', '.join(what)}" if what else ""))
+            finally:
+                self._toppled.clear()
+
     def sorted_into_containers(self) -> bool:
         """Each food type entirely inside one container, the two types in different containers (either way)."""
         g = self.goal
@@ -444,6 +492,11 @@ class KitchenEnv:
             return self._pick(action.object)
         if action.target is None or action.point is None:
             return StepResult(False, "place needs a target and a point (u, v)")
+        lo_uv, hi_uv = COORD_RANGE
+        if not all(math.isfinite(c) and lo_uv <= c <= hi_uv for c in action.point):
+            u, v = action.point
+            return StepResult(False, f"point ({u:g}, {v:g}) is outside the image: u and v must be within "
+                                     f"{lo_uv:g}-{hi_uv:g}")
         state = self.save_state()
         result = self._place(action.object, action.target, *action.point)
         if not result.ok:
@@ -468,16 +521,55 @@ class KitchenEnv:
         if self._free_hand() is None:
             return StepResult(False, f"{self._hands_full()}: open needs a free hand")
         closed = self._doors[name]
-        held = set(self.held())
-        for angle in np.linspace(closed, spec.door.open_angle, 7)[1:]:
-            self._set_door(name, float(angle))
-            for other in self._specs:
-                if other == name or other in held:
-                    continue
-                if self._penetration(name, other, link=0) is not None:
-                    self._set_door(name, closed)
-                    return StepResult(False, f"{name} door is blocked by {other}")
+        blocker = self._swing_blocker(name, closed, spec.door.open_angle)
+        if blocker is not None:
+            self._set_door(name, closed)
+            return StepResult(False, f"{name} door is blocked by {blocker}")
+        self._set_door(name, spec.door.open_angle)
         return StepResult(True)
+
+    def _swing_blocker(self, fridge: str, start: float, end: float) -> Optional[str]:
+        """The first body the door passes through (deeper than the tolerance) anywhere on its way from ``start``
+        to ``end``, checked continuously: over an angle interval every door point moves at most reach x half the
+        interval from where it is at the interval's middle, so a body farther than that is clear for the whole
+        interval, and an interval is split only while some body is nearer."""
+        spec = self._specs[fridge]
+        reach = door_reach(spec)
+        fx, fy, fz, _ = self._poses[fridge]
+        hinge = self._door_frame(fridge)
+        door_lo = fz + min(sh.xyz[2] - sh.size[2] for sh in spec.door.shapes if sh.kind == "box" and sh.collide)
+        door_hi = fz + max(sh.xyz[2] + sh.size[2] for sh in spec.door.shapes if sh.kind == "box" and sh.collide)
+        held = set(self.held())
+        candidates = []
+        for other in self._specs:
+            if other == fridge or other in held:
+                continue
+            lo, hi = self.aabb(other)
+            near_x = max(lo[0] - hinge[0], 0.0, hinge[0] - hi[0])
+            near_y = max(lo[1] - hinge[1], 0.0, hinge[1] - hi[1])
+            # The door turns about a vertical axis: only bodies within its reach and its height range can be hit.
+            if math.hypot(near_x, near_y) <= reach + PENETRATION_TOLERANCE and hi[2] > door_lo and lo[2] < door_hi:
+                candidates.append(other)
+        stack = [(start, end, candidates)]
+        while stack:
+            lo_a, hi_a, bodies = stack.pop()
+            mid = (lo_a + hi_a) / 2
+            travel = reach * abs(hi_a - lo_a) / 2
+            self._set_door(fridge, mid)
+            undecided = []
+            for other in bodies:
+                pts = p.getClosestPoints(self._bodies[fridge], self._bodies[other], travel + PENETRATION_TOLERANCE,
+                                         linkIndexA=0, physicsClientId=self._client)
+                if not pts:
+                    continue
+                distance = min(q[8] for q in pts)
+                if distance < -PENETRATION_TOLERANCE:
+                    return other
+                if distance - travel < -PENETRATION_TOLERANCE and travel > SWEEP_RESOLUTION:
+                    undecided.append(other)
+            if undecided:
+                stack += [(mid, hi_a, undecided), (lo_a, mid, undecided)]
+        return None
 
     def _pick(self, name: str) -> StepResult:
         spec = self._specs[name]
@@ -524,26 +616,34 @@ class KitchenEnv:
             if abs(direction[2]) > 1e-9:  # follow the ray through the wall down to the interior floor
                 t = (ilo[2] - origin[2]) / direction[2]
                 x, y = float(origin[0] + t * direction[0]), float(origin[1] + t * direction[1])
-            if half[0] > (ihi[0] - ilo[0]) / 2 or half[1] > (ihi[1] - ilo[1]) / 2:
+            spot = self._into_interior(name, target, x, y)
+            if spot is None:
                 return StepResult(False, f"{name} does not fit inside {target}")
-            x = float(np.clip(x, ilo[0] + half[0], ihi[0] - half[0]))
-            y = float(np.clip(y, ilo[1] + half[1], ihi[1] - half[1]))
+            x, y = spot
             start_z = float(ihi[2]) - 0.001
         else:
             start_z = self._below_ceiling(hit.point, start_z)
         landing = self._land(name, x, y, start_z)
         if isinstance(landing, StepResult):
             return landing
-        z_rest, support = landing
+        z_rest, support, contacts, touched = landing
         cx, cy = (lo[:2] + hi[:2]) / 2
         delta = np.array([x - cx, y - cy, z_rest + REST_GAP - lo[2]])
         self._shift(moving, delta)
-        # Rays against curved shapes are a little off; settle onto the support by its exact signed distance.
+        # The underside is sampled, so a curved one may sit a little high or low: close the vertical gap to the
+        # surfaces it rests on by their exact signed distance (contacts facing up only, not a wall beside it).
         for _ in range(2):
-            gap = self._distance(name, support, within=0.02)
+            gap = self._vertical_gap(name, touched)
             if gap is None or abs(gap - REST_GAP) < 1e-4:
                 break
             self._shift(moving, np.array([0.0, 0.0, REST_GAP - gap]))
+        com = self.centre_of_mass(moving)
+        margin = geometry.support_margin(contacts, com, CONTACT_RADIUS)
+        needed = min(STABILITY_MARGIN, 0.5 * geometry.support_depth(contacts, CONTACT_RADIUS))
+        if margin < needed:
+            load = " with what it carries" if len(moving) > 1 else ""
+            return StepResult(False, f"{name} would not rest stably on {support}: its centre of mass{load} is "
+                                     f"{'outside' if margin < 0 else 'at the edge of'} what holds it up")
         others = [o for o in self._specs if o not in moving and o not in self.held()]
         for n in moving:
             for other in others:
@@ -575,26 +675,72 @@ class KitchenEnv:
                        physicsClientId=self._client)[0]
         return start_z if up[0] < 0 else float(up[3][2]) - 0.001
 
+    def _into_interior(self, name: str, container: str, x: float, y: float) -> Optional[tuple[float, float]]:
+        """The box-centre spot nearest (x, y) at which the object lies within the container's interior in XY: its
+        bounding box within a box interior, its exact shapes within a round one; None when it fits nowhere."""
+        ilo, ihi = self.interior_bounds(container)
+        if self._specs[container].interior.shape == "disk":
+            (cx, cy), radius = (ilo[:2] + ihi[:2]) / 2, float(ihi[0] - ilo[0]) / 2
+            return geometry.fit_in_disk(self.footprint(name), float(cx), float(cy), radius, (x, y))
+        lo, hi = self.aabb(name)
+        half = (hi - lo) / 2
+        if half[0] > (ihi[0] - ilo[0]) / 2 or half[1] > (ihi[1] - ilo[1]) / 2:
+            return None
+        return (float(np.clip(x, ilo[0] + half[0], ihi[0] - half[0])),
+                float(np.clip(y, ilo[1] + half[1], ihi[1] - half[1])))
+
     def _land(self, name: str, x: float, y: float, start_z: float):
-        """Lower the object (box centre at x, y) from start_z: the highest surface under its footprint."""
-        pts = self._sample_points[name] + np.array([x, y])
+        """Lower the object (box centre at x, y) from start_z until its underside meets the surfaces below.
+
+        Returns (z of its lowest point, the body it mostly rests on, the XY points where it touches, the bodies it
+        touches), or the failed StepResult: nothing below, resting on something that cannot hold it up, or on an
+        open container's rim rather than its floor."""
+        offsets, lift = self._samples[name]
+        pts = offsets + np.array([x, y])
         starts = [(px, py, start_z) for px, py in pts]
         ends = [(px, py, -1.0) for px, py in pts]
         with self._parked(self.held()):
             hits = p.rayTestBatch(starts, ends, physicsClientId=self._client)
-        zs = np.array([h[3][2] if h[0] >= 0 else -np.inf for h in hits])
-        if not np.isfinite(zs).any():
+        uids = np.array([h[0] for h in hits])
+        surface = np.array([h[3][2] if h[0] >= 0 else -np.inf for h in hits])
+        if not np.isfinite(surface).any():
             return StepResult(False, f"nothing under {name} to rest on")
-        top = int(np.argmax(zs))
-        z_rest = float(zs[top])
-        support = self._names.get(hits[top][0])
-        if support is None or not self._specs[support].supports:
-            return StepResult(False, f"{name} cannot rest on {support or 'the wall'}")
-        resting = pts[zs >= z_rest - 0.003]
-        lo, hi = resting.min(axis=0), resting.max(axis=0)
-        if not (lo[0] - 0.005 <= x <= hi[0] + 0.005 and lo[1] - 0.005 <= y <= hi[1] + 0.005):
-            return StepResult(False, f"{name} would not rest stably: it lands on the edge of {support}")
-        return z_rest, support
+        rest = surface - lift  # where the object's lowest point would be if it touched the surface at this sample
+        z_rest = float(rest.max())
+        touching = np.isfinite(rest) & (rest >= z_rest - CONTACT_TOL)
+        counts: dict[Optional[str], int] = {}
+        for uid in uids[touching]:
+            body = self._names.get(int(uid))
+            counts[body] = counts.get(body, 0) + 1
+        for body in counts:
+            if body is None or not self._specs[body].supports:
+                return StepResult(False, f"{name} cannot rest on {body or 'the wall'}")
+            interior = self._specs[body].interior
+            if interior is not None and not interior.closed_top:
+                floor_z = self._poses[body][2] + interior.floor
+                on_body = touching & (uids == self._bodies[body])
+                if np.any(surface[on_body] > floor_z + CONTACT_TOL):
+                    return StepResult(False, f"{name} would rest on the rim of {body}, not on its floor")
+        support = max(counts, key=lambda b: counts[b])
+        return z_rest, support, pts[touching], sorted(counts)
+
+    def _vertical_gap(self, name: str, bodies: list[str]) -> Optional[float]:
+        gaps = [q[8] for b in bodies
+                for q in p.getClosestPoints(self._bodies[name], self._bodies[b], 0.02, physicsClientId=self._client)
+                if q[7][2] > 0.7]
+        return min(gaps) if gaps else None
+
+    def centre_of_mass(self, names: list[str]) -> tuple[float, float]:
+        """The XY centre of mass of the given bodies together (an object and what it carries)."""
+        total, mx, my = 0.0, 0.0, 0.0
+        for n in names:
+            mass, (lx, ly, _) = self._mass[n]
+            px, py, _, yaw = self._poses[n]
+            c, sn = math.cos(yaw), math.sin(yaw)
+            total += mass
+            mx += mass * (px + c * lx - sn * ly)
+            my += mass * (py + sn * lx + c * ly)
+        return mx / total, my / total
 
     def _shift(self, names: list[str], delta: np.ndarray) -> None:
         for n in names:
@@ -617,15 +763,43 @@ class KitchenEnv:
         depth = min(q[8] for q in pts)
         return depth if depth < -PENETRATION_TOLERANCE else None
 
-    def _footprint_points(self, spec: ObjectSpec, spacing: float = 0.01) -> np.ndarray:
-        """Points covering the object's footprint, relative to its box centre (at its start yaw, which it keeps)."""
+    def _underside_samples(self, spec: ObjectSpec, spacing: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+        """Points covering the object's footprint, relative to its box centre (at its start yaw, which it keeps),
+        with the height of its underside above its lowest point at each: a grid, each shape's outline, and the
+        lines a round underside rests on (a sphere's centre, a lying capsule's axis)."""
         fp = self.footprint(spec.name)
         cx, cy = fp.center
         hx, hy = fp.box.half
         nx, ny = max(int(math.ceil(2 * hx / spacing)), 1), max(int(math.ceil(2 * hy / spacing)), 1)
         gx, gy = np.meshgrid(np.linspace(-hx, hx, nx + 1) * 0.98 + cx, np.linspace(-hy, hy, ny + 1) * 0.98 + cy,
                              indexing="ij")
-        gx, gy = gx.ravel(), gy.ravel()
-        keep = fp.covers(gx, gy)
-        pts = np.c_[gx[keep], gy[keep]]
-        return np.vstack([[cx, cy], pts]) - np.array([cx, cy])
+        pts = [np.c_[gx.ravel(), gy.ravel()], [[cx, cy]]]
+        for shape in fp.shapes:
+            pts.append(_outline_and_axis(shape, spacing))
+        pts = np.vstack(pts)
+        pts = pts[fp.covers(pts[:, 0], pts[:, 1])]
+        px, py, _, yaw = spec.pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        bx, by = c * (pts[:, 0] - px) + s * (pts[:, 1] - py), -s * (pts[:, 0] - px) + c * (pts[:, 1] - py)
+        lift = underside(spec, bx, by)
+        keep = np.isfinite(lift)
+        return pts[keep] - np.array([cx, cy]), lift[keep]
+
+
+def _outline_and_axis(shape, spacing: float) -> np.ndarray:
+    """Sample points along a planar shape's outline (just inside it) and, for round undersides, where it is lowest."""
+    if isinstance(shape, Disk):
+        n = max(int(math.ceil(2 * math.pi * shape.r / spacing)), 8)
+        a = np.linspace(0, 2 * math.pi, n, endpoint=False)
+        ring = np.c_[shape.cx + 0.98 * shape.r * np.cos(a), shape.cy + 0.98 * shape.r * np.sin(a)]
+        return np.vstack([ring, [[shape.cx, shape.cy]]])
+    if isinstance(shape, Stadium):
+        n = max(int(math.ceil(math.dist((shape.x0, shape.y0), (shape.x1, shape.y1)) / (spacing / 2))), 1)
+        t = np.linspace(0.0, 1.0, n + 1)
+        return np.c_[shape.x0 + t * (shape.x1 - shape.x0), shape.y0 + t * (shape.y1 - shape.y0)]
+    c, s = math.cos(shape.yaw), math.sin(shape.yaw)
+    out = []
+    for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
+        la, lb = 0.98 * a * shape.hx, 0.98 * b * shape.hy
+        out.append((shape.cx + c * la - s * lb, shape.cy + s * la + c * lb))
+    return np.asarray(out)

@@ -9,7 +9,7 @@ Geometry: for each region, all objects still to come are packed at once (``geome
 pushed to one side), which keeps room for later objects; if nothing fits, obstacles are cleared onto the counter,
 fewest first. Objects are then placed farthest-from-the-camera first, so earlier placements never hide the spot
 of a later one. Every candidate plan is executed in a snapshot of the environment and kept only if every step
-succeeds and the goal holds, so a returned plan succeeds when executed.
+succeeds and the goal holds and survives settling under simulation, so a returned plan succeeds when executed.
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ class ExpertPlanner:
                 plan, cleared = moves
                 actions += plan
                 prerequisites += cleared
-        if not env.success():
+        if not env.settled_success()[0]:
             return None
         return Solution(actions, prerequisites, 0.0, None, dict(assignment))
 

@@ -72,6 +72,11 @@ class Rect:
     def shifted(self, dx: float, dy: float) -> "Rect":
         return replace(self, cx=self.cx + dx, cy=self.cy + dy)
 
+    def farthest_from(self, px: float, py: float) -> float:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return max(math.hypot(self.cx + c * a - s * b - px, self.cy + s * a + c * b - py)
+                   for a in (-self.hx, self.hx) for b in (-self.hy, self.hy))
+
 
 @dataclass(frozen=True)
 class Disk:
@@ -84,6 +89,9 @@ class Disk:
 
     def shifted(self, dx: float, dy: float) -> "Disk":
         return replace(self, cx=self.cx + dx, cy=self.cy + dy)
+
+    def farthest_from(self, px: float, py: float) -> float:
+        return math.hypot(self.cx - px, self.cy - py) + self.r
 
 
 @dataclass(frozen=True)
@@ -105,6 +113,9 @@ class Stadium:
 
     def shifted(self, dx: float, dy: float) -> "Stadium":
         return replace(self, x0=self.x0 + dx, y0=self.y0 + dy, x1=self.x1 + dx, y1=self.y1 + dy)
+
+    def farthest_from(self, px: float, py: float) -> float:
+        return max(math.hypot(self.x0 - px, self.y0 - py), math.hypot(self.x1 - px, self.y1 - py)) + self.r
 
 
 Shape2D = Rect | Disk | Stadium
@@ -137,6 +148,10 @@ class Footprint:
         for s in self.shapes:
             out |= s.covers(x, y, dilate)
         return out
+
+    def farthest_from(self, px: float, py: float) -> float:
+        """The largest distance from (px, py) to any point of the exact shapes."""
+        return max(s.farthest_from(px, py) for s in self.shapes)
 
 
 @dataclass(frozen=True)
@@ -348,3 +363,74 @@ def pack(
 ) -> Optional[dict[str, tuple[float, float]]]:
     """The first arrangement ``packings`` finds, or None when the footprints cannot all be fitted."""
     return next(packings(footprints, region, occupants, margin), None)
+
+
+def fit_in_disk(footprint: Footprint, cx: float, cy: float, radius: float, aim: tuple[float, float]
+                ) -> Optional[tuple[float, float]]:
+    """The box-centre position nearest ``aim`` on the segment from ``aim`` to the disk's centre at which the
+    footprint's exact shapes lie inside the disk (cx, cy, radius); None when it fits nowhere on it."""
+    def fits_at(t: float) -> bool:
+        x, y = aim[0] + t * (cx - aim[0]), aim[1] + t * (cy - aim[1])
+        return footprint.moved_to(x, y).farthest_from(cx, cy) <= radius
+
+    if fits_at(0.0):
+        return aim
+    if not fits_at(1.0):
+        return None
+    lo, hi = 0.0, 1.0  # moving towards the centre only brings every point of the footprint nearer to it
+    for _ in range(30):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if fits_at(mid) else (mid, hi)
+    return aim[0] + hi * (cx - aim[0]), aim[1] + hi * (cy - aim[1])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Support: where an object touches what holds it up, and how far its centre of mass is inside that
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """The convex hull (counter-clockwise, no repeated or collinear vertices) of (N, 2) points: (M, 2), M <= N;
+    one point or a segment's two ends when the points do not span an area."""
+    pts = np.unique(np.asarray(points, dtype=float).reshape(-1, 2), axis=0)
+    if len(pts) <= 2:
+        return pts
+
+    def cross(o, a, b) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    def chain(seq) -> list:
+        out: list = []
+        for q in seq:
+            while len(out) >= 2 and cross(out[-2], out[-1], q) <= 1e-12:
+                out.pop()
+            out.append(q)
+        return out
+
+    lower, upper = chain(pts), chain(pts[::-1])
+    return np.asarray(lower[:-1] + upper[:-1])
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    denom = float(ab @ ab)
+    t = 0.0 if denom == 0 else min(max(float((p - a) @ ab) / denom, 0.0), 1.0)
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def support_margin(contacts: np.ndarray, point: tuple[float, float], radius: float) -> float:
+    """Signed distance of ``point`` inside the support region: the convex hull of the contact points, each taken as
+    a disk of ``radius`` (so a single contact or a line of contacts still has a region). Negative outside."""
+    hull = convex_hull(contacts)
+    p = np.asarray(point, dtype=float)
+    edges = [(hull[i], hull[(i + 1) % len(hull)]) for i in range(len(hull))] if len(hull) > 1 else [(hull[0], hull[0])]
+    distance = min(_segment_distance(p, a, b) for a, b in edges)
+    inside = len(hull) >= 3 and all(
+        (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]) >= 0 for a, b in edges
+    )
+    return radius + (distance if inside else -distance)
+
+
+def support_depth(contacts: np.ndarray, radius: float) -> float:
+    """How deep inside its own support region the region's centroid lies (a measure of the region's size)."""
+    hull = convex_hull(contacts)
+    return support_margin(contacts, tuple(hull.mean(axis=0)), radius)

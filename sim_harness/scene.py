@@ -458,3 +458,119 @@ def fridge_keep_out(spec: ObjectSpec, pose: tuple[float, float, float, float], f
     boxes.append(Box2D(front_x, y0, pose[0] + it.center[0] - it.half[0], y1))
     return Box2D(min(b.xmin for b in boxes) - margin, min(b.ymin for b in boxes) - margin,
                  max(b.xmax for b in boxes) + margin, max(b.ymax for b in boxes) + margin)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Mass properties and undersides (stability at placement, and the settling simulation)
+
+# Density (kg/m^3) of each category's collision primitives, which are solid: a hollow mug or a filled bottle gets
+# the density that gives its real mass. Bowls are ceramic and braisers cast iron (their thin walls are modelled).
+DENSITY: dict[str, float] = {
+    "bowl": 2300.0, "braiser": 7200.0, "zucchini": 950.0, "tomato": 950.0, "carrot": 950.0, "potato": 950.0,
+    "eggplant": 950.0, "lemon": 950.0, "mug": 400.0, "bottle": 850.0, "jar": 900.0, "can": 1000.0,
+    "carton": 500.0, "box": 300.0,
+}
+
+
+def _volume_and_centre(s: Primitive) -> tuple[float, tuple[float, float, float]]:
+    if s.kind == "box":
+        volume = 8 * s.size[0] * s.size[1] * s.size[2]
+    elif s.kind == "cylinder":
+        volume = math.pi * s.size[0] ** 2 * s.size[1]
+    elif s.kind == "sphere":
+        volume = 4 / 3 * math.pi * s.size[0] ** 3
+    else:
+        volume = 4 / 3 * math.pi * s.size[0] ** 3 + math.pi * s.size[0] ** 2 * s.size[1]
+    return volume, s.xyz  # every primitive is symmetric about its own origin
+
+
+def mass_properties(spec: ObjectSpec) -> tuple[float, tuple[float, float, float]]:
+    """(mass in kg, centre of mass in the body frame) of a movable object, from its collision primitives."""
+    density = DENSITY.get(spec.category, 1000.0)
+    mass, moment = 0.0, np.zeros(3)
+    for s in spec.shapes:
+        if s.collide:
+            volume, centre = _volume_and_centre(s)
+            mass += density * volume
+            moment += density * volume * np.asarray(centre)
+    return mass, tuple(float(c) for c in moment / mass)
+
+
+def underside(spec: ObjectSpec, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Height of the object's lowest surface above its lowest point, at body-frame points (x, y) (inf where no
+    shape is above the point): 0 under a flat bottom, rising towards the rim of a sphere or a lying capsule."""
+    out = np.full(np.broadcast(x, y).shape, np.inf)
+    for s in spec.shapes:
+        if not s.collide:
+            continue
+        shape = planar_shape(s, (0.0, 0.0, 0.0, 0.0))
+        inside = shape.covers(x, y, 0.0)
+        if not inside.any():
+            continue
+        z0, _ = _shape_z(s)
+        if s.kind in ("box", "cylinder"):
+            bottom = np.full(out.shape, z0)
+        else:
+            if isinstance(shape, Stadium):
+                ax, ay = shape.x1 - shape.x0, shape.y1 - shape.y0
+                denom = ax * ax + ay * ay
+                t = np.clip(((x - shape.x0) * ax + (y - shape.y0) * ay) / denom, 0.0, 1.0) if denom > 0 else 0.0
+                d2 = (x - shape.x0 - t * ax) ** 2 + (y - shape.y0 - t * ay) ** 2
+            else:
+                d2 = (x - shape.cx) ** 2 + (y - shape.cy) ** 2
+            r = s.size[0]
+            bottom = z0 + r - np.sqrt(np.clip(r * r - d2, 0.0, None))
+        out = np.where(inside, np.minimum(out, bottom), out)
+    return out
+
+
+def oriented_bounds(spec: ObjectSpec, position: Vec3, quaternion: tuple[float, float, float, float]
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The exact world AABB of a movable body's collision shapes under any rotation (settled bodies may tilt)."""
+    rot = np.asarray(_rotation(quaternion))
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for s in spec.shapes:
+        if not s.collide:
+            continue
+        local = _rz(s.yaw) @ _ry(math.pi / 2 if s.lying else 0.0)  # the primitive's own frame in the body frame
+        frame = rot @ local
+        centre = rot @ np.asarray(s.xyz) + np.asarray(position)
+        if s.kind == "box":
+            half = np.abs(frame) @ np.asarray(s.size)
+        elif s.kind == "sphere":
+            half = np.full(3, s.size[0])
+        else:  # cylinder or capsule: along the frame's z axis
+            axis = frame[:, 2]
+            r, length = s.size
+            half = np.abs(axis) * length / 2
+            half = half + (r * np.sqrt(np.clip(1 - axis**2, 0.0, None)) if s.kind == "cylinder" else r)
+        lo, hi = np.minimum(lo, centre - half), np.maximum(hi, centre + half)
+    return lo, hi
+
+
+def _rotation(q: tuple[float, float, float, float]) -> list[list[float]]:
+    x, y, z, w = q
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def door_reach(spec: ObjectSpec) -> float:
+    """The farthest any part of the door gets from its hinge axis (how far a point of it moves per radian)."""
+    reach = 0.0
+    for s in spec.door.shapes:
+        if not s.collide:
+            continue
+        b = _shape_box(planar_shape(s, (0.0, 0.0, 0.0, 0.0)))
+        reach = max(reach, max(math.hypot(x, y) for x in (b.xmin, b.xmax) for y in (b.ymin, b.ymax)))
+    return reach

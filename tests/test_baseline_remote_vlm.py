@@ -85,7 +85,7 @@ def test_reasoning_tokens_come_from_the_api_usage(server, key_in_env, episode):
 
 def test_api_errors_are_failed_steps_and_bad_settings_are_named(server, key_in_env, episode, monkeypatch):
     reply = remote(server, "gpt-nope").plan(episode.env.observe(), episode, 0)
-    assert reply.response is None and not reply.unavailable and reply.error.startswith("API error 404")
+    assert reply.response is None and reply.error.startswith("API error 404")
     for settings, message in (
         ({"options": {"thinking_budget": "lots"}}, "thinking_budget must be a positive integer"),
         ({"options": {"extra_body": "[1]"}}, "extra_body must be a JSON object"),

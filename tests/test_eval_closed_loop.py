@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -17,7 +18,7 @@ from server.config import CheckpointSpec, ServerConfig
 from sim_harness.evaluation.loop import EpisodeLimits, default_max_steps
 from sim_harness.evaluation.planners import PlannerConfig
 from sim_harness.evaluation.runlog import read_episodes, read_manifest, read_steps
-from sim_harness.evaluation.runner import EvalConfig, run_eval
+from sim_harness.evaluation.runner import EvalConfig, EvalError, run_eval
 from sim_harness.report import write_report
 from sim_harness.suites import make_instance
 
@@ -74,9 +75,9 @@ def test_eval_against_the_real_server_writes_the_run_folder(random_run):
         assert e.max_steps == default_max_steps(len(instance.reference_plan))
         assert e.occupancy_ratio == pytest.approx(instance.occupancy_ratio)
         assert (e.family, e.split, e.n_prerequisites) == ("containment", "id", instance.n_prerequisites)
-        assert e.success == steps[e.index][-1].success_after
-        if not e.success:
-            assert e.failure_reason == "max_steps" and e.steps == e.max_steps
+        if not e.success:  # the random planner samples a fresh seed per call: it never ends as repeated_failure
+            assert (e.failure_reason == "max_steps" and e.steps == e.max_steps) or e.failure_reason == "unsettled"
+        assert e.success <= steps[e.index][-1].success_after
         for s in steps[e.index]:
             assert s.request_id == f"containment.id.{e.index:05d}-s0.step{s.step}"
             assert s.planner == "random" and s.latency_ms > 0 and "total_ms" in s.timing
@@ -93,6 +94,7 @@ def test_eval_against_the_real_server_writes_the_run_folder(random_run):
     assert summary["mean_steps"] == pytest.approx(sum(e.steps for e in records) / 3)
     assert summary["mean_completion_tokens"] == 0 and summary["visual_thought_rate"] is None  # random: no trace
     assert summary["server_errors"] == 0 and len(summary["ci95"]) == 2
+    assert summary["repeated_failures"] == 0 and manifest.planner_info["fresh_seed_per_call"] is True
 
 
 def test_episodes_do_not_depend_on_the_worker_count(server, random_run, tmp_path):
@@ -105,9 +107,9 @@ def test_episodes_do_not_depend_on_the_worker_count(server, random_run, tmp_path
         assert [(s.returned_actions, s.executed_action, s.result) for s in one_worker[index]] == expected
 
 
-def test_a_server_that_goes_away_ends_episodes_without_crashing_and_resume_reruns_them(tmp_path):
+def test_a_server_that_goes_away_stops_the_run_with_a_clear_error_and_resume_finishes_it(tmp_path):
     out = tmp_path / "flaky"
-    planner = PlannerConfig(retries=2, backoff_s=0.01)
+    planner = PlannerConfig(endpoint_timeout_s=1.0, backoff_s=0.05)
     config = dict(suite="containment/id", episodes=3, out=out, workers=1, progress=False,
                   limits=EpisodeLimits(max_steps=3))
     first = random_server().start()
@@ -116,19 +118,31 @@ def test_a_server_that_goes_away_ends_episodes_without_crashing_and_resume_rerun
         if record.index == 0:
             first.stop()
 
-    summary = run_eval(EvalConfig(**config, planner=PlannerConfig(**{**planner.__dict__, "endpoint": first.url})),
-                       on_episode=stop_after_first)
-    assert summary["episodes"] == 3 and summary["failure_reasons"]["server_unavailable"] == 2
-    assert summary["server_errors"] == 2 * 3  # each lost episode: the first attempt and two retries
-    lost = [e for e in read_episodes(out) if e.failure_reason == "server_unavailable"]
-    assert all("server unavailable after 3 attempts" in e.last_failure for e in lost)
+    started = time.monotonic()
+    with pytest.raises(EvalError) as stopped:
+        run_eval(EvalConfig(**config, planner=replace(planner, endpoint=first.url)), on_episode=stop_after_first)
+    assert time.monotonic() - started < 60  # stopped after the endpoint timeout, not retrying without end
+    message = str(stopped.value)
+    assert "stopped at episode 1" in message and "--endpoint-timeout-s 1" in message and "--resume" in message
+    assert [e.index for e in read_episodes(out)] == [0]  # the finished episode is kept; nothing half-logged
 
     with random_server() as second:  # a new server (a new port: the endpoint is not part of a run's identity)
-        summary = run_eval(EvalConfig(**config, resume=True,
-                                      planner=PlannerConfig(**{**planner.__dict__, "endpoint": second.url})))
+        summary = run_eval(EvalConfig(**config, resume=True, planner=replace(planner, endpoint=second.url)))
     assert summary["complete"] and summary["server_errors"] == 0
-    assert "server_unavailable" not in summary["failure_reasons"]
     assert_consistent(out, 3)
+
+
+def test_a_short_outage_is_retried_and_counted(tmp_path):
+    from sim_harness.evaluation.planners import EndpointUnavailable, Outage
+
+    outage = Outage("http://x", timeout_s=0.3, backoff_s=0.1)
+    delays = [outage.failed(OSError("down")) for _ in range(2)]
+    assert delays[0] == pytest.approx(0.1) and delays[1] == pytest.approx(0.2)
+    outage.answered()  # an answer ends the outage: the clock starts again
+    assert outage.failed(OSError("down")) == pytest.approx(0.1)
+    time.sleep(0.35)
+    with pytest.raises(EndpointUnavailable, match="failing for 0 s|failing for [0-9]+ s"):
+        outage.failed(OSError("still down"))
 
 
 def test_an_interrupted_expert_run_resumes_without_duplicate_or_lost_episodes(tmp_path):
@@ -186,9 +200,17 @@ def test_eval_of_a_tiny_qwen3_vl_planner_logs_its_token_usage(tiny_checkpoint, t
     manifest = read_manifest(out)
     assert manifest.label.endswith("(always)") and manifest.config["planner_identity"]["planner_kind"] == "model"
     steps = read_steps(out)
-    assert len(steps) == 2 and all(0 < s.usage.completion_tokens <= 32 for s in steps)
+    [episode] = read_episodes(out)
+    # Greedy decoding ignores the seed, so the model gets the episode's one seed: after a failed step on an
+    # unchanged observation the next request would be the very same, and the episode ends instead of repeating it.
+    if steps[0].result is None or not steps[0].result.ok:
+        assert len(steps) == 1 and episode.failure_reason == "repeated_failure"
+        assert summary["repeated_failures"] == 1
+    else:
+        assert len(steps) == 2
+    assert all(0 < s.usage.completion_tokens <= 32 for s in steps)
     assert all(s.usage.prompt_tokens > 0 and s.timing["decode_ms"] > 0 for s in steps)
-    assert summary["mean_completion_tokens"] == pytest.approx(sum(s.usage.completion_tokens for s in steps) / 2)
+    assert summary["mean_completion_tokens"] == pytest.approx(sum(s.usage.completion_tokens for s in steps) / len(steps))
     for s in steps:  # an untrained model: whatever it wrote is logged, and a step without an action is a failure
         assert (s.executed_action is None) == (not s.returned_actions)
         assert s.failure is not None or s.result.ok

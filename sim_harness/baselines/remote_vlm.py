@@ -36,6 +36,7 @@ from planner.prompts import build_prompt
 from sim_harness.evaluation.planners import (
     Episode,
     EpisodePlanner,
+    Outage,
     PlannerConfig,
     PlannerConfigError,
     PlannerReply,
@@ -75,7 +76,8 @@ class RemoteVlmPlanner(EpisodePlanner):
     """The seed's text-only prompt and the image to an OpenAI-compatible chat API; the answer parsed by the grammar.
 
     Server errors (5xx, 429, connection failures, timeouts) are retried with exponential backoff and counted; once
-    the retries are spent the episode ends as unavailable. Any other API error is this call's failed step.
+    the API has been failing for the endpoint timeout the run stops (resumable). Any other API error is this
+    call's failed step.
     """
 
     def __init__(self, config: PlannerConfig) -> None:
@@ -91,6 +93,7 @@ class RemoteVlmPlanner(EpisodePlanner):
         self.model = config.planner
         self._extra_body = settings["extra_body"]
         self._send_seed = settings["seed"]
+        self._outage = Outage(config.endpoint, config.endpoint_timeout_s, config.backoff_s)
         self._openai = openai
         self._client = openai.OpenAI(
             base_url=config.endpoint, api_key=api_key, timeout=config.request_timeout_s, max_retries=0
@@ -137,15 +140,13 @@ class RemoteVlmPlanner(EpisodePlanner):
             started = time.perf_counter()
             try:
                 completion = self._client.chat.completions.create(model=self.model, messages=messages, **options)
+                self._outage.answered()
                 break
             except (self._openai.APIConnectionError, self._openai.RateLimitError, self._openai.InternalServerError) as exc:
-                if server_errors >= self.config.retries:
-                    return PlannerReply(response=None, request_id=request_id, unavailable=True,
-                                        error=f"API unavailable after {server_errors + 1} attempts: {exc}",
-                                        server_errors=server_errors + 1)
-                time.sleep(min(30.0, self.config.backoff_s * 2**server_errors))
+                time.sleep(self._outage.failed(exc))
                 server_errors += 1
             except self._openai.APIStatusError as exc:
+                self._outage.answered()
                 return PlannerReply(response=None, request_id=request_id, server_errors=server_errors,
                                     error=f"API error {exc.status_code}: {exc.message}")
         elapsed_ms = (time.perf_counter() - started) * 1000.0

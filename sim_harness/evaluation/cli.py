@@ -44,7 +44,8 @@ def summary_line(summary: dict) -> str:
         f"mean steps {_fmt(summary['mean_steps'], '.2f')}, "
         f"tokens/call {_fmt(summary['mean_completion_tokens'], '.0f')}, "
         f"visual-thought rate {_fmt(summary['visual_thought_rate'], '.1%')}, "
-        f"server errors {summary['server_errors']}"
+        f"server errors {summary['server_errors']}, unsettled {summary['unsettled']}, "
+        f"repeated failures {summary['repeated_failures']}"
     )
 
 
@@ -97,7 +98,9 @@ def eval_command(
     max_new_tokens: Annotated[int, typer.Option(help="Generation limit per call.")] = DEFAULTS.max_new_tokens,
     temperature: Annotated[float, typer.Option(help="Sampling temperature (0: greedy).")] = DEFAULTS.temperature,
     request_timeout_s: Annotated[float, typer.Option(help="HTTP timeout per call.")] = DEFAULTS.request_timeout_s,
-    retries: Annotated[int, typer.Option(help="Retries of a call on server errors, with backoff.")] = DEFAULTS.retries,
+    endpoint_timeout_s: Annotated[float, typer.Option(
+        help="Stop the run (resumable with --resume) once the endpoint has been unreachable or answering 5xx for "
+             "this many seconds; shorter outages are retried with backoff.")] = DEFAULTS.endpoint_timeout_s,
     ready_timeout_s: Annotated[float, typer.Option(help="Wait for a loading server.")] = DEFAULTS.ready_timeout_s,
     progress: ProgressOpt = True,
 ) -> None:
@@ -114,7 +117,7 @@ def eval_command(
         harness_planner=harness_planner, label=label, progress=progress,
         planner=PlannerConfig(
             endpoint=endpoint, planner=planner, api_key=api_key, mode=mode, max_new_tokens=max_new_tokens,
-            temperature=temperature, request_timeout_s=request_timeout_s, retries=retries,
+            temperature=temperature, request_timeout_s=request_timeout_s, endpoint_timeout_s=endpoint_timeout_s,
             ready_timeout_s=ready_timeout_s, options=_parse_options(option),
         ),
         limits=EpisodeLimits(max_steps=max_steps, episode_timeout_s=episode_timeout_s, image_size=image_size),

@@ -3,6 +3,12 @@
 Observe, ask the planner, execute only the first returned action, re-observe, and repeat until the task's success
 predicate holds (read from the simulator, never from the planner), the step limit is reached, or the episode's
 wall-time limit passes. A call that yields no executable action is a failed step with its reason, not a crash.
+
+The episode succeeds only if its goal also survives settling (``KitchenEnv.settled_success``: ~1 s of simulation
+under gravity); one whose goal falls apart ends as ``unsettled``. A planner that promises the same answer to the
+same request (``EpisodePlanner.request_key``) and is about to be sent a request it already answered in this
+episode with a failed step would fail the same way again, so the episode ends there as ``repeated_failure``.
+The step limit (2 x the expert's plan length + 4) is this project's choice; the seed states none.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from .records import EpisodeRecord, StepRecord, StepResultRecord
 
 @dataclass(frozen=True)
 class EpisodeLimits:
-    max_steps: Optional[int] = None  # None: 2 x the expert's plan length + 4 (issue 3, §7)
+    max_steps: Optional[int] = None  # None: 2 x the expert's plan length + 4 (the project's choice, not the seed's)
     episode_timeout_s: float = 1800.0
     image_size: int = 448
 
@@ -75,7 +81,11 @@ def run_episode(
         )
         planner.start_episode(episode)
         steps, failure_reason = _run_steps(planner, episode, env, max_steps, limits.episode_timeout_s, started)
-        success = failure_reason is None and bool(env.success())
+        settle_failure = None
+        if failure_reason is None:
+            settled, settle_failure = env.settled_success()
+            failure_reason = None if settled else "unsettled"
+        success = failure_reason is None
     finally:
         env.close()
 
@@ -96,7 +106,7 @@ def run_episode(
         failed_steps=len(failures),
         invalid_responses=sum(1 for s in steps if s.response_id is not None and not s.returned_actions),
         failure_reason=None if success else (failure_reason or "max_steps"),
-        last_failure=failures[-1] if failures else None,
+        last_failure=settle_failure or (failures[-1] if failures else None),
         max_steps=max_steps,
         expert_plan_length=reference_length,
         completion_tokens=sum(s.usage.completion_tokens for s in responses),
@@ -119,8 +129,9 @@ def run_episode(
 def _run_steps(
     planner: EpisodePlanner, episode: Episode, env, max_steps: int, timeout_s: float, started: float
 ) -> tuple[list[StepRecord], Optional[str]]:
-    """The loop itself; returns the step records and why it stopped early (None: success or the step limit)."""
+    """The loop itself; returns the step records and why it stopped early (None: the goal holds)."""
     steps: list[StepRecord] = []
+    failed_requests: set[str] = set()
     while not env.success():
         if len(steps) >= max_steps:
             return steps, "max_steps"
@@ -128,6 +139,9 @@ def _run_steps(
             return steps, "wall_time"
         step = len(steps)
         observation = env.observe()
+        key = planner.request_key(observation, episode, step)
+        if key is not None and key in failed_requests:
+            return steps, "repeated_failure"
         call_started = time.perf_counter()
         reply = planner.plan(observation, episode, step)
         record = _step_record(episode, step, reply, (time.perf_counter() - call_started) * 1000.0)
@@ -139,11 +153,12 @@ def _run_steps(
             record.result = StepResultRecord(ok=bool(result.ok), reason=result.reason)
             if not result.ok:
                 record.failure = f"{action} failed: {result.reason}"
-        planner.record_result(episode, step, action, bool(record.result and record.result.ok))
+        ok = bool(record.result and record.result.ok)
+        planner.record_result(episode, step, action, ok)
+        if key is not None and reply.response is not None and not ok:
+            failed_requests.add(key)
         record.success_after = bool(env.success())
         steps.append(record)
-        if reply.unavailable:
-            return steps, "server_unavailable"
     return steps, None
 
 

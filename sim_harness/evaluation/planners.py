@@ -31,6 +31,39 @@ class PlannerConfigError(ValueError):
     """A harness-side planner that cannot be built from the given settings (unknown name, missing endpoint...)."""
 
 
+class EndpointUnavailable(RuntimeError):
+    """The planner's endpoint has been unreachable (or answering 5xx) for longer than the endpoint timeout: the
+    run stops; its finished episodes are kept and ``--resume`` continues it."""
+
+
+class Outage:
+    """How long an endpoint has been failing without a break. Each failure returns how long to wait before the
+    next attempt (exponential backoff, at least the server's Retry-After, never past the deadline); once the
+    endpoint has failed for ``timeout_s`` it raises EndpointUnavailable. Any answer ends the outage."""
+
+    def __init__(self, what: str, timeout_s: float, backoff_s: float):
+        self.what, self.timeout_s, self.backoff_s = what, timeout_s, backoff_s
+        self.since: Optional[float] = None
+        self.failures = 0
+
+    def failed(self, exc: BaseException, retry_after: Optional[float] = None) -> float:
+        now = time.monotonic()
+        if self.since is None:
+            self.since, self.failures = now, 0
+        down = now - self.since
+        if down >= self.timeout_s:
+            raise EndpointUnavailable(
+                f"{self.what} has been unreachable or failing for {down:.0f} s (--endpoint-timeout-s "
+                f"{self.timeout_s:g}); last error: {exc}"
+            )
+        delay = max(self.backoff_s * 2**self.failures, retry_after or 0.0)
+        self.failures += 1
+        return min(delay, 30.0, self.timeout_s - down)
+
+    def answered(self) -> None:
+        self.since, self.failures = None, 0
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Every setting a harness-side planner may need; picklable, so each worker process builds its own planner."""
@@ -42,7 +75,7 @@ class PlannerConfig:
     max_new_tokens: int = 1024
     temperature: float = 0.0
     request_timeout_s: float = 300.0
-    retries: int = 5  # attempts after the first on a server error, with exponential backoff
+    endpoint_timeout_s: float = 120.0  # how long the endpoint may stay unreachable or 5xx before the run stops
     backoff_s: float = 0.5
     ready_timeout_s: float = 60.0  # how long to wait for a server that is still loading
     options: dict[str, str] = field(default_factory=dict)
@@ -61,10 +94,12 @@ class Episode:
     env: "KitchenEnv"
     reference_plan: list = field(default_factory=list)  # the expert's plan from the initial state (privileged)
 
-    def call_seed(self, step: int) -> int:
-        """The seed sent with call `step`: distinct per step, so a seeded stochastic planner does not repeat the
-        same failed answer on an unchanged observation, and fixed per (episode, step) for determinism."""
-        return (self.planner_seed * 1_000_003 + step) % (2**63)
+    def call_seed(self, step: int, fresh: bool = True) -> int:
+        """The seed sent with call `step`. ``fresh``: distinct per step, so a planner that samples does not repeat
+        the same failed answer on an unchanged observation; otherwise the episode's one seed, for a planner whose
+        answer does not depend on it (greedy decoding), so an unchanged observation makes an identical request.
+        Either way a function of (episode, step) only."""
+        return (self.planner_seed * 1_000_003 + (step if fresh else 0)) % (2**63)
 
     def request_id(self, step: int) -> str:
         return f"{self.episode_id.replace('/', '.')}.step{step}"
@@ -76,8 +111,7 @@ class PlannerReply:
 
     response: Optional[PlanResponse]
     request_id: Optional[str] = None
-    error: Optional[str] = None  # why there is no response (a 4xx, an unparseable request, retries exhausted)
-    unavailable: bool = False  # the planner could not be reached even after retries: the episode ends
+    error: Optional[str] = None  # why there is no response (a 4xx, an unparseable request)
     server_errors: int = 0  # failed attempts that were retried before this reply
 
 
@@ -107,7 +141,14 @@ class EpisodePlanner(ABC):
 
     @abstractmethod
     def plan(self, observation: Any, episode: Episode, step: int) -> PlannerReply:
-        """Answer call `step` of `episode` for `observation` (a sim_harness.env Observation)."""
+        """Answer call `step` of `episode` for `observation` (a sim_harness.env Observation). A planner that
+        cannot be reached raises EndpointUnavailable once its outage outlasts the endpoint timeout."""
+
+    def request_key(self, observation: Any, episode: Episode, step: int) -> Optional[str]:
+        """The identity of the request call `step` would make, for a planner that promises the same answer to
+        the same request (the loop ends an episode that repeats a request whose answer failed); None: no such
+        promise, every call is made."""
+        return None
 
     def record_result(self, episode: Episode, step: int, action: Any, ok: bool) -> None:
         """Told after each call what the harness executed (None: nothing) and whether it succeeded."""
@@ -226,9 +267,16 @@ class EndpointPlanner(EpisodePlanner):
     """A planner hosted behind POST /plan (ours, or any server speaking the contract).
 
     Server errors (5xx, and connection failures) are retried with exponential backoff, honouring Retry-After, and
-    counted; once the retries are spent the reply says the planner is unavailable and the episode ends, to be run
-    again by --resume. A 4xx is this call's failure, with the server's message as the reason.
+    counted; once the endpoint has been failing for ``endpoint_timeout_s`` without a break the run stops
+    (EndpointUnavailable), to be continued by --resume. A 4xx is this call's failure, with the server's message.
+
+    The contract gives the same answer to the same request and seed. The seed changes per call only for a planner
+    that samples (a model at temperature > 0, and the random and Fast Downward baselines, which sample whatever the
+    temperature); a greedy model gets the episode's one seed, so its request on an unchanged observation is the
+    very request it answered before, and ``request_key`` says so.
     """
+
+    SEED_INDEPENDENT_KINDS = frozenset({"model"})  # kinds whose answer at temperature 0 ignores the seed
 
     def __init__(self, config: PlannerConfig) -> None:
         from apivot_client import PlannerClient, PlannerError
@@ -253,6 +301,9 @@ class EndpointPlanner(EpisodePlanner):
             self._client.close()
             raise PlannerConfigError(f"{config.endpoint} hosts no planner {name!r}; it hosts: {', '.join(names)}")
         self.info = next(p for p in self._planners.planners if p.name == name)
+        self.fresh_seed = not (config.temperature == 0 and self.info.kind in self.SEED_INDEPENDENT_KINDS)
+        self._outage = Outage(config.endpoint, config.endpoint_timeout_s, config.backoff_s)
+        self._prepared: Optional[tuple[str, int, Any]] = None  # (episode id, step, request) built by request_key
 
     @classmethod
     def from_config(cls, config: PlannerConfig) -> "EndpointPlanner":
@@ -264,6 +315,7 @@ class EndpointPlanner(EpisodePlanner):
             "planner": self.info.name,
             "planners": self._planners.model_dump(mode="json"),
             "version": self._version,
+            "fresh_seed_per_call": self.fresh_seed,
         }
 
     def label(self) -> str:
@@ -273,26 +325,47 @@ class EndpointPlanner(EpisodePlanner):
     def identity(self) -> dict[str, Any]:
         return {"kind": self.kind, "planner": self.info.name, "planner_kind": self.info.kind, "hash": self.info.hash}
 
+    def _request(self, observation: Any, episode: Episode, step: int):
+        """The PlanRequest of call `step` (ValueError: the observation does not make a valid request)."""
+        from apivot_client import build_request
+
+        if self._prepared is not None and self._prepared[:2] == (episode.episode_id, step):
+            return self._prepared[2]
+        request = build_request(
+            observation.rgb,
+            observation.goal,
+            list(observation.objects),
+            constraints=list(observation.constraints),
+            n_arms=observation.n_arms,
+            planner=self.info.name,
+            mode=self.config.mode,
+            max_new_tokens=self.config.max_new_tokens,
+            temperature=self.config.temperature,
+            seed=episode.call_seed(step, fresh=self.fresh_seed),
+            request_id=episode.request_id(step),
+            episode_id=episode.episode_id,
+            step=step,
+        )
+        self._prepared = (episode.episode_id, step, request)
+        return request
+
+    def request_key(self, observation: Any, episode: Episode, step: int) -> Optional[str]:
+        import hashlib
+
+        try:
+            request = self._request(observation, episode, step)
+        except ValueError:
+            return None
+        # What the planner sees, seed included; the ids that only label the call are left out.
+        canonical = request.model_dump_json(exclude={"request_id", "step"})
+        return hashlib.sha256(canonical.encode()).hexdigest()
+
     def plan(self, observation: Any, episode: Episode, step: int) -> PlannerReply:
-        from apivot_client import ClientError, PlannerConnectionError, ServerError, build_request
+        from apivot_client import ClientError, PlannerConnectionError, ServerError
 
         request_id = episode.request_id(step)
         try:
-            request = build_request(
-                observation.rgb,
-                observation.goal,
-                list(observation.objects),
-                constraints=list(observation.constraints),
-                n_arms=observation.n_arms,
-                planner=self.info.name,
-                mode=self.config.mode,
-                max_new_tokens=self.config.max_new_tokens,
-                temperature=self.config.temperature,
-                seed=episode.call_seed(step),
-                request_id=request_id,
-                episode_id=episode.episode_id,
-                step=step,
-            )
+            request = self._request(observation, episode, step)
         except ValueError as exc:  # the observation does not make a valid request (no visible object, say)
             error = f"observation is not a valid request: {exc}"
             return PlannerReply(response=None, request_id=request_id, error=error)
@@ -300,20 +373,13 @@ class EndpointPlanner(EpisodePlanner):
         while True:
             try:
                 response = self._client.send(request)
+                self._outage.answered()
                 return PlannerReply(response=response, request_id=request_id, server_errors=server_errors)
             except ClientError as exc:
+                self._outage.answered()
                 return PlannerReply(response=None, request_id=request_id, error=str(exc), server_errors=server_errors)
             except (ServerError, PlannerConnectionError) as exc:
-                if server_errors >= self.config.retries:
-                    return PlannerReply(
-                        response=None,
-                        request_id=request_id,
-                        error=f"server unavailable after {server_errors + 1} attempts: {exc}",
-                        unavailable=True,
-                        server_errors=server_errors + 1,
-                    )
-                delay = self.config.backoff_s * 2**server_errors
-                time.sleep(min(30.0, max(delay, getattr(exc, "retry_after", None) or 0.0)))
+                time.sleep(self._outage.failed(exc, getattr(exc, "retry_after", None)))
                 server_errors += 1
 
     def close(self) -> None:

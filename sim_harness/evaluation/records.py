@@ -14,8 +14,10 @@ from apivot_client.models import InvalidAction, TraceStep, Usage
 
 RUN_SCHEMA = "apivot-run/1"
 
-# Why an episode ended without success.
-FailureReason = Literal["max_steps", "wall_time", "server_unavailable"]
+# Why an episode ended without success. ``unsettled``: the goal held but did not survive settling;
+# ``repeated_failure``: the planner was about to get a request it had answered with a failed step;
+# ``server_unavailable``: written by older runs only (an unreachable endpoint now stops the run).
+FailureReason = Literal["max_steps", "wall_time", "unsettled", "repeated_failure", "server_unavailable"]
 
 
 class _Record(BaseModel):

@@ -19,7 +19,7 @@ from typing import Callable, Iterator, Optional
 from tqdm import tqdm
 
 from .loop import EpisodeLimits, run_episode, split_suite
-from .planners import EpisodePlanner, PlannerConfig, make_planner
+from .planners import EndpointUnavailable, EpisodePlanner, PlannerConfig, make_planner
 from .records import EpisodeRecord, Manifest, StepRecord
 from .runlog import RunFolder, now_iso
 from .stats import summarize
@@ -103,7 +103,7 @@ def _manifest(config: EvalConfig, planner: EpisodePlanner) -> Manifest:
             "max_new_tokens": config.planner.max_new_tokens,
             "temperature": config.planner.temperature,
             "request_timeout_s": config.planner.request_timeout_s,
-            "retries": config.planner.retries,
+            "endpoint_timeout_s": config.planner.endpoint_timeout_s,
             "options": dict(config.planner.options),
             **asdict(config.limits),
         },
@@ -179,6 +179,9 @@ def run_eval(config: EvalConfig, on_episode: Optional[Callable[[EpisodeRecord], 
 
 
 def _harness_failure(config: EvalConfig, index: int, exc: BaseException) -> EvalError:
+    if isinstance(exc, EndpointUnavailable):
+        return EvalError(f"stopped at episode {index} of {config.suite}: {exc}; the finished episodes are kept in "
+                         f"{config.out}: run the same command with --resume once the endpoint answers again")
     # The simulator or the expert broke, not the planner: stop rather than count it as a planner's failure.
     return EvalError(
         f"episode {index} of {config.suite} (seed {config.seed}) failed inside the harness: {exc!r}; "

@@ -76,6 +76,9 @@ def summarize(episodes: Sequence[EpisodeRecord]) -> dict:
         "invalid_responses": sum(e.invalid_responses for e in episodes),
         "server_errors": sum(e.server_errors for e in episodes),
         "failure_reasons": _count(e.failure_reason or "unknown" for e in episodes if not e.success),
+        # Counted apart: goals reached that physics did not hold, and episodes cut short by a repeated request.
+        "unsettled": sum(e.failure_reason == "unsettled" for e in episodes),
+        "repeated_failures": sum(e.failure_reason == "repeated_failure" for e in episodes),
         "mean_planner_ms_per_call": sum(e.planner_ms for e in episodes) / calls if calls else None,
         "mean_episode_wall_s": _mean(e.wall_s for e in episodes),
     }
