@@ -1,7 +1,8 @@
 """Expert success per suite: draw N instances of each suite, plan each afresh in a new world, execute, check.
 
 Drawing an instance already runs the expert (unsolvable draws are redrawn), so the interesting figures are:
-``success`` -- a fresh plan in a fresh world succeeds (planning and execution are reproducible end to end);
+``success`` -- a fresh plan in a fresh world succeeds, its goal surviving 1 s of settling under simulation
+(planning and execution are reproducible end to end);
 ``first_draw_solved`` -- the share of instances whose first draw the expert solved, i.e. how often the raw
 scene distribution needs resampling; and the suite's make-up: plan length, prerequisites, occupancy, regimes.
 The baseline in the same run is the stored reference plan: ``fresh_plan_equals_reference`` counts agreement.
@@ -30,7 +31,7 @@ def run(job: tuple[str, int, int]) -> dict:
     drawn = time.perf_counter() - start
     with KitchenEnv(instance, image_size=64) as env:
         plan = ExpertPlanner().plan(env)
-        ok = all(env.step(a).ok for a in plan) and env.success()
+        ok = all(env.step(a).ok for a in plan) and env.settled_success()[0]
     return {
         "suite": suite, "success": bool(ok), "attempt": instance.attempt, "plan_length": len(plan),
         "same_as_reference": plan == list(instance.reference_plan), "n_prerequisites": instance.n_prerequisites,
@@ -61,7 +62,7 @@ def main() -> None:
             "mean_attempts": statistics.mean(row["attempt"] + 1 for row in r),
             "fresh_plan_equals_reference": sum(row["same_as_reference"] for row in r) / len(r),
             "mean_plan_length": statistics.mean(row["plan_length"] for row in r),
-            "objects": [min(row["n_objects"] for row in r), max(row["n_objects"] for row in r)],
+            "objects": dict(sorted(Counter(row["n_objects"] for row in r).items())),
             "prerequisites": dict(sorted(Counter(row["n_prerequisites"] for row in r).items())),
             "occupancy_ratio_quartiles": [round(occ[len(occ) // 4], 3), round(occ[len(occ) // 2], 3),
                                           round(occ[3 * len(occ) // 4], 3)],

@@ -3,7 +3,8 @@
 Baselines in the same run: a bare TinyRenderer call (what an observation costs beyond the render) and one worker
 (what a second worker adds). An expert episode is what `python -m sim_harness expert` does per episode: draw the
 instance (the expert checks it while drawing), build the 448x448 world, observe, plan, then execute every action
-with an observation after each, and check success. The last line is one JSON object.
+with an observation after each, and judge success after settling (1 s of simulation). The last line is one JSON
+object.
 
 The machine is shared, so beside wall-clock rates it reports rates per CPU-second of the benchmark's own processes
 (``*_per_cpu_*``): what one dedicated core gives. ``cpu_efficiency_2w`` compares episodes per CPU-minute with 2
@@ -43,7 +44,7 @@ def expert_episode(job: tuple[str, int]) -> tuple[bool, float]:
                 ok = False
                 break
             env.observe()
-        ok = ok and env.success()
+        ok = ok and env.settled_success()[0]
     return ok, time.process_time() - cpu
 
 

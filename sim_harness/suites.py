@@ -1,10 +1,13 @@
 """The task suites: each instance is a deterministic function of (suite, index, seed).
 
 An instance's scene is drawn from ``numpy.random.SeedSequence((family, split, seed, index, attempt))``; different
-splits therefore draw from disjoint seed streams. A sorting instance's capacity regime is drawn once, from
-``SeedSequence((family, split, seed, index))``, before any redraw. Every draw is checked by the expert planner and redrawn (next
-``attempt``) until it is solvable and has the properties its suite asks for, so only solvable instances exist
-(as in the seed). Counts follow the seed's appendix A.4.
+splits therefore draw from disjoint seed streams. What the suite fixes per instance is drawn once, from
+``SeedSequence((family, split, seed, index))``, before any redraw: a sorting instance's capacity regime, then the
+number of goal objects (uniform over the suite's range). Every scene draw is checked by the expert planner and
+redrawn (next ``attempt``) until it is solvable and has the properties its suite asks for, so only solvable
+instances exist (as in the seed), and redraws cannot skew the regime mix or the object counts towards what is
+easy. Counts follow the seed's appendix A.4; the long-horizon splits differ from their id splits in the object
+count only, except where docs/harness.md states why.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from .scene import (
 )
 
 SortingRegime = Literal["both_valid", "one_valid"]
-MAX_ATTEMPTS = 200
+MAX_ATTEMPTS = 1000  # scene draws per instance; most rejected draws fail in the sampler, which is cheap
 
 
 @dataclass(frozen=True)
@@ -120,13 +123,15 @@ def make_instance(suite: str, index: int, seed: int = 0) -> TaskInstance:
 
     expert = ExpertPlanner()
     base = (_FAMILY_CODE[cfg.family], _SPLIT_CODE[cfg.split], seed, index)
-    # The capacity regime is drawn once per instance, before any redraw, so redraws cannot skew the 50:50 mix.
+    # Drawn once per instance, before any redraw, so redraws cannot skew the 50:50 regime mix or the counts.
+    fixed = np.random.default_rng(np.random.SeedSequence(base))
     regime: Optional[SortingRegime] = None
     if cfg.family != "containment":
-        regime = "one_valid" if np.random.default_rng(np.random.SeedSequence(base)).random() < 0.5 else "both_valid"
+        regime = "one_valid" if fixed.random() < 0.5 else "both_valid"
+    n_objects = int(fixed.integers(cfg.n_objects[0], cfg.n_objects[1] + 1))
     for attempt in range(MAX_ATTEMPTS):
         rng = np.random.default_rng(np.random.SeedSequence(base + (attempt,)))
-        draft = _SAMPLERS[cfg.family](rng, cfg, regime)
+        draft = _SAMPLERS[cfg.family](rng, cfg, n_objects, regime)
         if draft is None:
             continue
         instance = TaskInstance(
@@ -402,22 +407,17 @@ def _fridge_obstacles(rng: np.random.Generator, layout: _Layout, namer: _Namer, 
     return True
 
 
-def _sample_containment(rng: np.random.Generator, cfg: SuiteConfig, regime: None = None) -> Optional[_Draft]:
+def _sample_containment(rng: np.random.Generator, cfg: SuiteConfig, n: int, regime: None = None
+                        ) -> Optional[_Draft]:
     namer = _Namer()
-    long = cfg.split == "long_horizon"
-    fridge_size = (rng.uniform(0.46, 0.58) if long else rng.uniform(0.36, 0.54), rng.uniform(0.36, 0.46),
-                   rng.uniform(0.36, 0.46))
+    fridge_size = (rng.uniform(0.36, 0.54), rng.uniform(0.36, 0.46), rng.uniform(0.36, 0.46))
     door_open = not cfg.complex and rng.random() > 0.35
     layout = _layout(rng, namer, fridge_size, door_open)
-    n = int(rng.integers(cfg.n_objects[0], cfg.n_objects[1] + 1))
     interior_height = layout.fridge.interior.top - layout.fridge.interior.floor
-    if cfg.complex:
-        n_obstacles = int(rng.integers(1, 3))
-    else:
-        n_obstacles = int(rng.choice([0, 0, 1, 2])) if not long else int(rng.choice([0, 0, 1]))
+    n_obstacles = int(rng.integers(1, 3)) if cfg.complex else int(rng.choice([0, 0, 1, 2]))
     if not _fridge_obstacles(rng, layout, namer, n_obstacles, big=cfg.complex):
         return None
-    radii = [rng.uniform(0.042, 0.062) if long else rng.uniform(0.045, 0.09) for _ in range(n)]
+    radii = [rng.uniform(0.045, 0.09) for _ in range(n)]
     heights = [rng.uniform(0.75, 1.0) for _ in range(n)]
     yaws = [float(rng.uniform(0, math.pi)) for _ in range(n)]
     names = [namer("bowl") for _ in range(n)]
@@ -479,11 +479,10 @@ def _capacities(rng: np.random.Generator, by_type: list[list[ObjectSpec]], regim
     return small, max(_disk_needed(big) * rng.uniform(1.03, 1.15), small + 0.02)
 
 
-def _sample_sorting(rng: np.random.Generator, cfg: SuiteConfig, regime: SortingRegime, store: bool = False
-                   ) -> Optional[_Draft]:
+def _sample_sorting(rng: np.random.Generator, cfg: SuiteConfig, n: int, regime: SortingRegime,
+                    store: bool = False) -> Optional[_Draft]:
     namer = _Namer()
     long = cfg.split == "long_horizon"
-    n = int(rng.integers(cfg.n_objects[0], cfg.n_objects[1] + 1))
     n_a = int(rng.integers(1, n))
     types = [str(t) for t in rng.choice(FOOD_TYPES, 2, replace=False)]
     items = [_food_spec(rng, namer(types[0] if k < n_a else types[1]), types[0] if k < n_a else types[1])
@@ -515,26 +514,25 @@ def _sample_sorting(rng: np.random.Generator, cfg: SuiteConfig, regime: SortingR
         braisers[k] = spec
     if store and not _fridge_obstacles(rng, layout, namer, int(rng.choice([0, 0, 0, 1])), big=False):
         return None
-    if cfg.complex:  # something in each braiser takes room the food needs
+    if cfg.complex:  # an obstacle in the middle of each braiser takes the room the food needs: clear both first
         for host in braisers:
             cat = ("mug", "jar", "can")[int(rng.integers(3))]
-            spec = _place_inside(rng, host, _distractor_spec(rng, namer(cat), cat, big=True), layout.objects,
-                                 margin=0.004)
-            if spec is None:
-                return None
+            region = _interior_region(host)
+            r = rng.uniform(0.5, 0.62) * region.box.half[0]  # sized to the braiser, so it is in the way whatever goes in
+            height = {"mug": rng.uniform(0.08, 0.10), "jar": rng.uniform(0.09, 0.13), "can": rng.uniform(0.1, 0.12)}[cat]
+            size = (2 * r * 0.8 + 0.025, 2 * r * 0.8, height) if cat == "mug" else (2 * r, 2 * r, height)
+            spec = distractor(namer(cat), cat, size, (0.0, 0.0, 0.0, float(rng.uniform(0, math.pi))), _colour(rng, cat))
+            fp = footprint_of(spec, (0.0, 0.0, 0.0, spec.pose[3]))
+            spec = _at(spec, fp, *region.box.center, region.floor_z, host.name)
             layout.objects.append(spec)
-    in_fridge = cfg.complex  # one item starts shut in the closed fridge
     foods = []
-    for k, spec in enumerate(items):
-        if in_fridge and k == n - 1:
-            spec = _place_inside(rng, layout.fridge, spec, layout.objects)
-        else:
-            spec = _place_on_counter(rng, layout, spec, margin=0.008 if long else 0.012)
+    for spec in items:  # every target object starts visible on the counter (seed, appendix A)
+        spec = _place_on_counter(rng, layout, spec, margin=0.012)
         if spec is None:
             return None
         layout.objects.append(spec)
         foods.append(spec.name)
-    if not _add_distractors(rng, layout, namer, int(rng.integers(0, 2 if long else 3))):
+    if not _add_distractors(rng, layout, namer, int(rng.integers(0, 3))):
         return None
     containers = tuple(b.name for b in braisers)
     family = "storing_leftovers" if store else "sorting"
@@ -542,11 +540,12 @@ def _sample_sorting(rng: np.random.Generator, cfg: SuiteConfig, regime: SortingR
     return _Draft(goal, layout.spec(), regime)
 
 
-def _sample_storing(rng: np.random.Generator, cfg: SuiteConfig, regime: SortingRegime) -> Optional[_Draft]:
-    return _sample_sorting(rng, cfg, regime, store=True)
+def _sample_storing(rng: np.random.Generator, cfg: SuiteConfig, n: int, regime: SortingRegime
+                    ) -> Optional[_Draft]:
+    return _sample_sorting(rng, cfg, n, regime, store=True)
 
 
-_SAMPLERS: dict[str, Callable[[np.random.Generator, SuiteConfig, Optional[SortingRegime]], Optional[_Draft]]] = {
+_SAMPLERS: dict[str, Callable[[np.random.Generator, SuiteConfig, int, Optional[SortingRegime]], Optional[_Draft]]] = {
     "containment": _sample_containment,
     "sorting": _sample_sorting,
     "storing_leftovers": _sample_storing,
