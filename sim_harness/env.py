@@ -441,7 +441,8 @@ class KitchenEnv:
 
     def settled_success(self) -> tuple[bool, Optional[str]]:
         """Whether the goal holds and still holds after the scene settles under simulation (``physics.settle``),
-        with why not; the state itself is left as it was (the world stays kinematic)."""
+        with why not: the goal predicate on the settled poses, every goal container (a bowl, a braiser) still
+        upright. The state itself is left as it was (the world stays kinematic)."""
         if not self.success():
             return False, "the goal does not hold"
         settled = physics.settle(self.scene, self._poses, self._doors, exclude=self.held())
@@ -456,10 +457,11 @@ class KitchenEnv:
                     self._toppled.add(name)
                 self._aabbs[name] = (lo, hi)
             try:
-                if self.success():
-                    return True, None
                 g = self.goal
                 relevant = [n for n in (*g.objects, *g.containers) if n in settled]
+                # A container on its side stores nothing, even where its box is still in the fridge.
+                if self.success() and not any(n in self._toppled and self._specs[n].interior for n in relevant):
+                    return True, None
                 what = [f"{n} tipped over" if n in self._toppled else
                         f"{n} moved {100 * math.dist(before[n][:3], self._poses[n][:3]):.1f} cm" for n in relevant
                         if n in self._toppled or math.dist(before[n][:3], self._poses[n][:3]) > 0.002]

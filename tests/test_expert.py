@@ -22,7 +22,7 @@ def test_expert_plans_succeed_when_executed(suite):
                 assert all(0 <= c <= 1000 and c == int(c) for c in action.point)
             result = env.step(action)
             assert result.ok, f"{action}: {result.reason}"
-        assert env.success()
+        assert env.settled_success() == (True, None)  # the goal survives 1 s of simulation
 
 
 def test_expert_replans_from_an_intermediate_state_with_a_full_hand():
@@ -33,4 +33,4 @@ def test_expert_replans_from_an_intermediate_state_with_a_full_hand():
         plan = ExpertPlanner().plan(env)
         for action in plan:
             assert env.step(action).ok, action
-        assert env.success()
+        assert env.settled_success() == (True, None)

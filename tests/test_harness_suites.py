@@ -80,3 +80,49 @@ def test_render_writes_a_labelled_picture(tmp_path):
         assert image.size == (256, 256)
     bad = CliRunner().invoke(app, ["render", "--suite", "nope/id", "--index", "0", "--out", str(out)])
     assert bad.exit_code != 0 and "unknown suite 'nope/id'" in bad.output
+
+
+def test_the_object_count_is_drawn_once_not_with_each_redraw():
+    """Redraws (attempt > 0) keep the count drawn for the instance, so they cannot skew counts towards small ones."""
+    import numpy as np
+
+    from sim_harness.suites import _FAMILY_CODE, _SPLIT_CODE
+
+    redrawn = 0
+    for suite in ("sorting/long_horizon", "storing_leftovers/id"):
+        cfg = SUITES[suite]
+        for index in range(6):
+            inst = make_instance(suite, index, 0)
+            fixed = np.random.default_rng(np.random.SeedSequence((_FAMILY_CODE[cfg.family], _SPLIT_CODE[cfg.split],
+                                                                  0, index)))
+            fixed.random()  # the regime comes first
+            assert len(inst.goal.objects) == fixed.integers(cfg.n_objects[0], cfg.n_objects[1] + 1)
+            redrawn += inst.attempt > 0
+    assert redrawn > 0  # the property is exercised where it matters
+
+
+def test_sorting_complex_shows_every_target_on_the_counter_and_needs_clearing_both_containers():
+    for index in range(3):
+        inst = make_instance("sorting/complex", index, 0)
+        foods = {o.name: o for o in inst.scene.objects if o.name in inst.goal.objects}
+        assert set(foods) == set(inst.goal.objects) and all(o.parent == "counter_1" for o in foods.values())
+        with KitchenEnv(inst, image_size=448) as env:
+            observation = env.observe()
+            assert set(inst.goal.objects) <= {o.name for o in observation.objects}  # all visible, in the request
+            facts = set(observation.constraints)
+            assert all(f"{name} is on counter_1" in facts for name in inst.goal.objects)
+        cleared = [a.object for a in inst.reference_plan if a.op == "place" and a.target == "counter_1"]
+        assert inst.n_prerequisites == 2 and len(cleared) == 2
+
+
+def test_long_horizon_splits_change_the_object_count_and_nothing_else_of_containment():
+    """containment/long_horizon draws bowls, fridge and obstacles as containment/id does (docs/harness.md)."""
+    def radii(suite: str) -> list[float]:
+        out = []
+        for index in range(4):
+            inst = make_instance(suite, index, 0)
+            out += [inst.scene.object(b).interior.half[0] for b in inst.goal.objects]
+        return out
+
+    long = radii("containment/long_horizon")
+    assert len(long) >= 20 and max(long) > 0.065  # bowls as large as id's (4.5-9 cm), not capped at 6.2 cm

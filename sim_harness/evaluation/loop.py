@@ -60,10 +60,16 @@ def run_episode(
     planner: EpisodePlanner, suite: str, index: int, seed: int, limits: EpisodeLimits
 ) -> tuple[EpisodeRecord, list[StepRecord]]:
     """Run episode `index` of `suite` under run seed `seed` with `planner`; the records to log."""
-    from sim_harness.env import KitchenEnv
     from sim_harness.suites import make_instance
 
-    instance = make_instance(suite, index, seed)
+    return run_instance(planner, make_instance(suite, index, seed), limits)
+
+
+def run_instance(planner: EpisodePlanner, instance, limits: EpisodeLimits) -> tuple[EpisodeRecord, list[StepRecord]]:
+    """One episode on a given task instance (a suite's, or one built by hand)."""
+    from sim_harness.env import KitchenEnv
+
+    suite, index, seed = instance.suite, instance.index, instance.seed
     env = KitchenEnv(instance, image_size=limits.image_size)
     started = time.monotonic()  # the episode's clock: drawing the instance is not the planner's time
     try:
