@@ -401,7 +401,7 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
     def chain(seq) -> list:
         out: list = []
         for q in seq:
-            while len(out) >= 2 and cross(out[-2], out[-1], q) <= 1e-12:
+            while len(out) >= 2 and cross(out[-2], out[-1], q) <= 0:
                 out.pop()
             out.append(q)
         return out

@@ -5,7 +5,7 @@ Every figure is recomputed from each run's episodes.jsonl (and steps.jsonl for t
 from a summary, so a report of a resumed or still-running run is exact for the episodes it holds. Runs are grouped
 by label (the manifest's, or `DIR=LABEL` on the command line): one table row per label, one column group per
 suite, like the seed's Tables 1 and 3. Plots (matplotlib, PNG):
-- success_by_occupancy.png — success vs occupancy-ratio bins, one line per label (seed Fig. 4);
+- success_by_occupancy.png — success vs occupancy-ratio bins, one panel per task family, one line per label (seed Fig. 4);
 - success_vs_tokens.png — success vs mean completion tokens per planner call, one point per label (seed Fig. 6);
 - visual_thoughts_by_constraint.png — for each label whose planner writes reasoning steps, how often a step is
   identified with each constraint type and, of those, how often it carries a visual thought (seed Fig. 7).
@@ -195,38 +195,49 @@ def _bin_index(value: float, edges: np.ndarray) -> int:
     return int(min(max(np.searchsorted(edges, value, side="right") - 1, 0), len(edges) - 2))
 
 
+def _family(run: Run) -> str:
+    return run.suite.partition("/")[0]
+
+
 def plot_success_by_occupancy(runs: Sequence[Run], path: Path, n_bins: int = 4) -> bool:
-    edges = occupancy_bin_edges(runs, n_bins)
-    if edges is None:
+    """One panel per task family, each with its own quantile bins: the families' occupancy ranges hardly overlap
+    (storing leftovers sits near 0.66, the id suites near 0.3), so pooled bins would mostly sort by family."""
+    families = [f for f in FAMILY_ORDER if any(_family(r) == f for r in runs)]
+    families += sorted({_family(r) for r in runs} - set(families))
+    panels = [(f, [r for r in runs if _family(r) == f]) for f in families]
+    panels = [(f, rs, edges) for f, rs in panels if (edges := occupancy_bin_edges(rs, n_bins)) is not None]
+    if not panels:
         return False
     plt = _pyplot()
-
-    n = len(edges) - 1
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    x = np.arange(n)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.2), squeeze=False)
     labels = _labels(runs)
-    for k, label in enumerate(labels):
-        counts = np.zeros((n, 2), dtype=int)  # successes, episodes
-        for run in runs:
-            if run.label != label:
+    for ax, (family, family_runs, edges) in zip(axes[0], panels):
+        n = len(edges) - 1
+        x = np.arange(n)
+        for k, label in enumerate(labels):
+            counts = np.zeros((n, 2), dtype=int)  # successes, episodes
+            for run in family_runs:
+                if run.label != label:
+                    continue
+                for e in run.episodes:
+                    if e.occupancy_ratio is not None:
+                        counts[_bin_index(e.occupancy_ratio, edges)] += (int(e.success), 1)
+            keep = counts[:, 1] > 0
+            if not keep.any():
                 continue
-            for e in run.episodes:
-                if e.occupancy_ratio is not None:
-                    b = _bin_index(e.occupancy_ratio, edges)
-                    counts[b] += (int(e.success), 1)
-        keep = counts[:, 1] > 0
-        rates = np.where(keep, counts[:, 0] / np.maximum(counts[:, 1], 1), np.nan)
-        intervals = [wilson_interval(int(s), int(t)) or (np.nan, np.nan) for s, t in counts]
-        err = np.array([[r - lo, hi - r] for r, (lo, hi) in zip(rates, intervals)]).T
-        offset = (k - (len(labels) - 1) / 2) * 0.06
-        ax.errorbar(x[keep] + offset, rates[keep], yerr=err[:, keep], marker="o", capsize=3, label=label)
-    ax.set_xticks(x, [f"{edges[i]:.2f}–{edges[i + 1]:.2f}" for i in range(n)])
-    ax.set_xlabel("occupancy ratio (task objects' footprint ÷ free target area)")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title("Success by occupancy ratio (95 % Wilson intervals)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+            rates = np.where(keep, counts[:, 0] / np.maximum(counts[:, 1], 1), np.nan)
+            intervals = [wilson_interval(int(s), int(t)) or (np.nan, np.nan) for s, t in counts]
+            err = np.array([[r - lo, hi - r] for r, (lo, hi) in zip(rates, intervals)]).T
+            offset = (k - (len(labels) - 1) / 2) * 0.06
+            ax.errorbar(x[keep] + offset, rates[keep], yerr=err[:, keep], marker="o", capsize=3, label=label)
+        ax.set_xticks(x, [f"{edges[i]:.2f}–{edges[i + 1]:.2f}" for i in range(n)])
+        ax.set_xlabel("occupancy ratio (task objects' footprint ÷ free target area)")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(f"{family.replace('_', ' ')}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Success by occupancy ratio, per task family (95 % Wilson intervals)")
     fig.tight_layout()
     _save(fig, path)
     return True
