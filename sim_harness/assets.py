@@ -53,23 +53,20 @@ def object_urdf(spec: ObjectSpec, inertial: Inertial = _KINEMATIC, door_fixed_at
     welded at that angle, as the settling simulation wants it)."""
     links = [_link("base", spec.shapes, spec.rgba, inertial)]
     joints = []
-    if spec.door is not None and door_fixed_at is not None:
+    if spec.door is not None:
         d = spec.door
         links.append(_link("door", d.shapes, d.rgba))
         hx, hy, hz = d.hinge
-        joints.append(
-            '<joint name="door_hinge" type="fixed"><parent link="base"/><child link="door"/>'
-            f'<origin xyz="{hx:.6f} {hy:.6f} {hz:.6f}" rpy="0 0 {d.axis_sign * door_fixed_at:.6f}"/></joint>'
-        )
-    elif spec.door is not None:
-        d = spec.door
-        links.append(_link("door", d.shapes, d.rgba))
-        hx, hy, hz = d.hinge
-        joints.append(
-            '<joint name="door_hinge" type="revolute"><parent link="base"/><child link="door"/>'
-            f'<origin xyz="{hx:.6f} {hy:.6f} {hz:.6f}" rpy="0 0 0"/><axis xyz="0 0 {d.axis_sign:.1f}"/>'
-            f'<limit lower="0" upper="{max(d.open_angle, 0.01) + 0.2:.6f}" effort="10" velocity="1"/></joint>'
-        )
+        joint = '<joint name="door_hinge" type="{}"><parent link="base"/><child link="door"/>'
+        if door_fixed_at is not None:
+            joints.append(joint.format("fixed") + f'<origin xyz="{hx:.6f} {hy:.6f} {hz:.6f}" '
+                          f'rpy="0 0 {d.axis_sign * door_fixed_at:.6f}"/></joint>')
+        else:
+            joints.append(
+                joint.format("revolute") + f'<origin xyz="{hx:.6f} {hy:.6f} {hz:.6f}" rpy="0 0 0"/>'
+                f'<axis xyz="0 0 {d.axis_sign:.1f}"/>'
+                f'<limit lower="0" upper="{max(d.open_angle, 0.01) + 0.2:.6f}" effort="10" velocity="1"/></joint>'
+            )
     body = "\n".join(links + joints)
     return f'<?xml version="1.0"?>\n<robot name="{spec.name}">\n{body}\n</robot>'
 

@@ -68,10 +68,9 @@ def settle(
             for spec in scene.objects:
                 if spec.name in skip:
                     continue
-                if not spec.movable:
-                    door = doors.get(spec.name) if spec.door is not None else None
-                    _surface(load(spec.name, object_urdf(spec, door_fixed_at=door or 0.0) if spec.door else
-                                  object_urdf(spec), poses[spec.name], True), client)
+                if not spec.movable:  # the counter, the fridge: fixed, a door welded where it stands
+                    urdf = object_urdf(spec, door_fixed_at=doors.get(spec.name, 0.0))
+                    _surface(load(spec.name, urdf, poses[spec.name], True), client)
                     continue
                 mass, com = mass_properties(spec)
                 uid = load(spec.name, object_urdf(spec, inertial=(mass, com)), poses[spec.name], False)

@@ -81,3 +81,13 @@ def test_summary_of_planners_without_traces_has_no_visual_thought_rate():
     assert s["visual_thought_rate"] is None and s["mean_completion_tokens"] == 0
     empty = summarize([])
     assert empty["episodes"] == 0 and empty["success_rate"] is None and empty["ci95"] is None
+
+
+def test_unsettled_and_repeated_failures_are_counted_apart():
+    kw = dict(calls=2, completion=0, reasoning=0, trace_steps=0, with_vt=0)
+    episodes = [_episode(0, False, reason="unsettled", **kw), _episode(1, False, reason="repeated_failure", **kw),
+                _episode(2, False, reason="repeated_failure", **kw), _episode(3, False, reason="max_steps", **kw),
+                _episode(4, True, **kw)]
+    s = summarize(episodes)
+    assert (s["unsettled"], s["repeated_failures"]) == (1, 2)
+    assert s["failure_reasons"] == {"max_steps": 1, "repeated_failure": 2, "unsettled": 1}
