@@ -186,3 +186,37 @@ def test_the_stability_check_agrees_with_pybullet(inset):
     with KitchenEnv(hand_built(kitchen(base, standing), goal), image_size=64) as env:
         moved = math.dist(_settle(env)["carton_1"][0], env.pose("carton_1")[:3])
         assert (moved < 0.002) == (inset > 0), moved
+
+
+def test_the_door_swing_check_agrees_with_a_fine_sweep_of_pybullet_distances():
+    """Bottles around the closed door's path: `open` fails exactly when some angle on the way (sampled every
+    0.05°) puts the door more than 1 mm into the bottle, and leaves the door closed when it does."""
+    import numpy as np
+    import pybullet as p
+
+    from sim_harness.scene import distractor
+
+    rng = np.random.default_rng(3)
+    outcomes = set()
+    for k in range(10):
+        # the door of kitchen()'s fridge hinges at about (0.21, 0.6) and sweeps the area in front of it, x < 0.21
+        x, y = rng.uniform(-0.25, 0.2), rng.uniform(0.1, 0.62)
+        bottle = distractor("bottle_1", "bottle", (0.06, 0.06, 0.22), (x, y, TOP + 0.0005, 0.0), (0.2, 0.5, 0.3, 1))
+        goal = Goal("containment", ("bottle_1",), region="minifridge_1")
+        with KitchenEnv(hand_built(kitchen(bottle, door_open=False), goal), image_size=64) as env:
+            if env._penetration("minifridge_1", "bottle_1") is not None:
+                continue  # overlaps the fridge itself
+            fridge, uid = env._bodies["minifridge_1"], env._bodies["bottle_1"]
+            deepest = 0.0
+            for angle in np.linspace(0.0, env.spec("minifridge_1").door.open_angle, 2101):
+                p.resetJointState(fridge, 0, float(angle), physicsClientId=env._client)
+                pts = p.getClosestPoints(fridge, uid, 0.0, linkIndexA=0, physicsClientId=env._client)
+                deepest = min([deepest] + [q[8] for q in pts])
+            p.resetJointState(fridge, 0, 0.0, physicsClientId=env._client)
+            if abs(deepest + 0.001) < 0.0005:
+                continue  # within half a millimetre of the tolerance: either answer is right
+            result = env.step(Action(op="open", object="minifridge_1"))
+            assert result.ok == (deepest > -0.001), (x, y, deepest, result.reason)
+            assert env.door_open("minifridge_1") == result.ok
+            outcomes.add(result.ok)
+    assert outcomes == {True, False}  # both sides of the rule were exercised

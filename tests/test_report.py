@@ -99,3 +99,19 @@ def test_notes_follow_the_results_table_and_a_missing_file_is_named(tmp_path):
     assert text.splitlines()[table_end + 2] == "The expert solves what it planned."
     with pytest.raises(ReportError, match="no such file"):
         write_report([str(a)], tmp_path / "out", notes=tmp_path / "missing.md")
+
+
+def test_occupancy_is_binned_per_family(tmp_path):
+    from sim_harness.report import load_run, occupancy_bin_edges, plot_success_by_occupancy
+
+    a = make_run(tmp_path / "a", "p", "containment/id", [True, False, True, False], occupancy=[0.1, 0.2, 0.3, 0.4])
+    b = make_run(tmp_path / "b", "p", "storing_leftovers/id", [False, True, False, True],
+                 occupancy=[0.6, 0.7, 0.8, 0.9])
+    runs = [load_run(str(a)), load_run(str(b))]
+    # each family gets its own quantile edges (pooled ones would put each family into bins of its own)
+    assert occupancy_bin_edges(runs[:1], 2).tolist() == pytest.approx([0.1, 0.25, 0.4])
+    assert occupancy_bin_edges(runs[1:], 2).tolist() == pytest.approx([0.6, 0.75, 0.9])
+    assert plot_success_by_occupancy(runs, tmp_path / "occ.png", n_bins=2)
+    one = tmp_path / "one.png"
+    assert plot_success_by_occupancy(runs[:1], one, n_bins=2)
+    assert Image.open(tmp_path / "occ.png").size[0] > 1.8 * Image.open(one).size[0]  # a panel per family
