@@ -6,8 +6,8 @@ The API others build on (evaluation, dataset generation) is small and kept stabl
     instance = make_instance("containment/id", index=0, seed=0)   # deterministic; only solvable instances exist
     # SUITES: containment/{train,id,long_horizon,complex}, sorting/{train,id,long_horizon,complex},
     #         storing_leftovers/id
-    # TaskInstance: suite, family, split, index, seed, goal (apivot_client.task_language.Goal), scene (SceneSpec: all that
-    #   rebuilds the world), occupancy_ratio, n_prerequisites, sorting_regime ("both_valid" | "one_valid" | None),
+    # TaskInstance: suite, family, split, index, seed, goal (apivot_client.task_language.Goal), scene (SceneSpec:
+    #   all that rebuilds the world), occupancy_ratio, n_prerequisites, sorting_regime ("both_valid" | "one_valid" | None),
     #   reference_plan (the expert's plan from the start), attempt, n_arms; to_dict() / from_dict() for JSON.
 
     from sim_harness.env import KitchenEnv
@@ -18,7 +18,9 @@ The API others build on (evaluation, dataset generation) is small and kept stabl
                               # (list[apivot_client.models.SceneObject], visible + held, centre projected 0-1000),
                               # constraints (fact lines), goal (Goal.sentence()), n_arms; obs.png() -> PNG bytes
     res = env.step(action)    # apivot_client.models.Action -> StepResult(ok, reason); failure leaves state unchanged
-    env.success()             # the goal, read from simulator state
+    env.success()             # the goal predicate, read from simulator state
+    env.settled_success()     # (ok, why not): the goal after 1 s of pybullet settling (sim_harness.physics) -- what
+                              # an episode's success is; the kinematic state is left untouched
     with env.snapshot():      # undone at the end of the block (save_state()/restore_state() underneath)
         env.step(...); future = env.observe()
 
