@@ -418,3 +418,50 @@ def test_support_margin_is_the_signed_distance_to_the_hull(points, query):
     assert abs(abs(margin) - distance) <= 0.02
     # the hull contains every input point (within rounding)
     assert all(g.support_margin(pts, tuple(q), 0.0) >= -1e-9 for q in pts)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from(["rect", "disk", "stadium"]), st.floats(-0.5, 0.5), st.floats(-0.5, 0.5),
+       st.floats(0.01, 0.2), st.floats(0.01, 0.2), st.floats(0, math.pi), st.floats(-0.5, 0.5), st.floats(-0.5, 0.5))
+def test_farthest_from_is_the_farthest_outline_point(kind, cx, cy, a, b, yaw, px, py):
+    if kind == "rect":
+        shape = g.Rect(cx, cy, a, b, yaw)
+    elif kind == "disk":
+        shape = g.Disk(cx, cy, a)
+    else:
+        shape = g.Stadium(cx, cy, cx + b * math.cos(yaw), cy + b * math.sin(yaw), a)
+    fp = g.Footprint("f", g.Box2D(-1, -1, 1, 1), (shape,))
+    pts = outline(fp, 800)
+    brute = float(np.max(np.hypot(pts[:, 0] - px, pts[:, 1] - py)))
+    assert fp.farthest_from(px, py) == pytest.approx(brute, abs=2e-3)
+
+
+def test_keep_out_boxes_grow_by_the_erosion_on_every_side():
+    keep = g.Box2D(0.08, 0.03, 0.12, 0.07)
+    r = region(keep_out=[keep])
+    x = np.array([0.075, 0.125, 0.1, 0.1, 0.1])
+    y = np.array([0.05, 0.05, 0.025, 0.075, 0.05])
+    assert r.contains_points(x, y, 0.004).tolist() == [True, True, True, True, False]
+    assert r.contains_points(x, y, 0.006).tolist() == [False, False, False, False, False]
+
+
+def test_the_grid_blocks_every_occupant_even_where_they_overlap():
+    r = region()
+    a, b = disk_fp("a", 0.08, 0.05, 0.02), disk_fp("b", 0.1, 0.05, 0.02)
+    grid = g._grid(r, [a, b], 0.0, CELL)
+    half_diag = CELL * math.sqrt(0.5)
+    for fp in (a, b):
+        assert grid.blocked[fp.covers(grid.x, grid.y, half_diag)].all()
+
+
+def test_centres_of_a_box_away_from_the_origin():
+    x, y = g._centres(g.Box2D(1.0, 2.0, 1.012, 2.028), 0.005)
+    assert x.shape == (3, 6) and x[0, 0] == pytest.approx(1.0025) and y[0, -1] == pytest.approx(2.0275)
+
+
+def test_fit_in_disk_off_axis():
+    fp = disk_fp("t", 0.0, 0.0, 0.03)
+    x, y = g.fit_in_disk(fp, 0.5, 0.2, 0.1, (0.5 + 0.3, 0.2 + 0.4))  # aimed 0.5 from the centre, up and right
+    assert math.hypot(x - 0.5, y - 0.2) == pytest.approx(0.07, abs=1e-6)
+    assert (x - 0.5) / (y - 0.2) == pytest.approx(0.75)  # moved straight towards the centre
+    assert g.fit_in_disk(fp, 0.5, 0.2, 0.1, (0.5 + 0.3, 0.2)) == (pytest.approx(0.57, abs=1e-6), pytest.approx(0.2))
