@@ -391,46 +391,48 @@ def fit_in_disk(footprint: Footprint, cx: float, cy: float, radius: float, aim: 
 def convex_hull(points: np.ndarray) -> np.ndarray:
     """The convex hull (counter-clockwise, no repeated or collinear vertices) of (N, 2) points: (M, 2), M <= N;
     one point or a segment's two ends when the points do not span an area."""
-    pts = np.unique(np.asarray(points, dtype=float).reshape(-1, 2), axis=0)
+    pts = np.unique(np.asarray(points, dtype=float).reshape(-1, 2), axis=0)  # sorted by x, then y
     if len(pts) <= 2:
         return pts
+    # A hull vertex is the lowest or the highest point of its x: keep those (contacts come in grid columns).
+    first = np.r_[True, pts[1:, 0] != pts[:-1, 0]]
+    last = np.r_[pts[1:, 0] != pts[:-1, 0], True]
+    candidates = [tuple(q) for q in pts[first | last].tolist()]
 
-    def cross(o, a, b) -> float:
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    def chain(seq) -> list:
+    def chain(seq: list) -> list:
         out: list = []
-        for q in seq:
-            while len(out) >= 2 and cross(out[-2], out[-1], q) <= 0:
+        for qx, qy in seq:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (qy - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (qx - out[-2][0])) <= 0:
                 out.pop()
-            out.append(q)
+            out.append((qx, qy))
         return out
 
-    lower, upper = chain(pts), chain(pts[::-1])
+    lower, upper = chain(candidates), chain(candidates[::-1])
     return np.asarray(lower[:-1] + upper[:-1])
 
 
-def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    denom = float(ab @ ab)
-    t = 0.0 if denom == 0 else min(max(float((p - a) @ ab) / denom, 0.0), 1.0)
-    return float(np.linalg.norm(p - (a + t * ab)))
+def _hull_margin(hull: np.ndarray, p: np.ndarray, radius: float) -> float:
+    if len(hull) == 1:
+        return radius - float(np.linalg.norm(p - hull[0]))
+    a, b = hull, np.roll(hull, -1, axis=0)
+    if len(hull) == 2:
+        a, b = hull[:1], hull[1:]
+    ab, ap = b - a, p - a
+    denom = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", ap, ab) / np.where(denom > 0, denom, 1.0), 0.0, 1.0)
+    distance = float(np.min(np.linalg.norm(ap - t[:, None] * ab, axis=1)))
+    inside = len(hull) >= 3 and bool(np.all(ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0] >= 0))
+    return radius + (distance if inside else -distance)
 
 
 def support_margin(contacts: np.ndarray, point: tuple[float, float], radius: float) -> float:
     """Signed distance of ``point`` inside the support region: the convex hull of the contact points, each taken as
     a disk of ``radius`` (so a single contact or a line of contacts still has a region). Negative outside."""
-    hull = convex_hull(contacts)
-    p = np.asarray(point, dtype=float)
-    edges = [(hull[i], hull[(i + 1) % len(hull)]) for i in range(len(hull))] if len(hull) > 1 else [(hull[0], hull[0])]
-    distance = min(_segment_distance(p, a, b) for a, b in edges)
-    inside = len(hull) >= 3 and all(
-        (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]) >= 0 for a, b in edges
-    )
-    return radius + (distance if inside else -distance)
+    return _hull_margin(convex_hull(contacts), np.asarray(point, dtype=float), radius)
 
 
 def support_depth(contacts: np.ndarray, radius: float) -> float:
     """How deep inside its own support region the region's centroid lies (a measure of the region's size)."""
     hull = convex_hull(contacts)
-    return support_margin(contacts, tuple(hull.mean(axis=0)), radius)
+    return _hull_margin(hull, hull.mean(axis=0), radius)

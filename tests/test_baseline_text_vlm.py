@@ -16,7 +16,7 @@ from planner.tiny import TinySpec, build_tiny_checkpoint
 from sim_harness.env import KitchenEnv
 from sim_harness.evaluation.loop import EpisodeLimits
 from sim_harness.evaluation.planners import PlannerConfig
-from sim_harness.evaluation.runlog import read_manifest, read_steps
+from sim_harness.evaluation.runlog import read_episodes, read_manifest, read_steps
 from sim_harness.evaluation.runner import EvalConfig, run_eval
 from sim_harness.suites import make_instance
 
@@ -46,7 +46,10 @@ def test_through_the_server_and_the_evaluator(text_checkpoint, tmp_path):
     [info] = read_manifest(out).planner_info["planners"]["planners"]
     assert info["prompt_style"] == "text" and info["kind"] == "model"
     steps = read_steps(out)
-    assert len(steps) == 2 and all(s.usage.completion_tokens > 0 and s.trace for s in steps)
+    [episode] = read_episodes(out)
+    # a greedy model that failed its first step would be asked the very same request again: the episode ends there
+    assert len(steps) == 2 or (len(steps) == 1 and episode.failure_reason == "repeated_failure")
+    assert all(s.usage.completion_tokens > 0 and s.trace for s in steps)
     with KitchenEnv(make_instance("sorting/id", 0)) as env:
         names = [o.name for o in env.observe().objects]
     parsed = parse_output(steps[0].trace, names, style="text")  # what the server returned is the text grammar's

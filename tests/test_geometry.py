@@ -396,10 +396,9 @@ def test_support_margin_inside_outside_and_degenerate():
     assert g.support_margin(np.array([[0.0, 0.0], [1.0, 0.0]]), (1.5, 0.0), 0.002) == pytest.approx(-0.498)
     assert g.support_depth(square, 0.0) == pytest.approx(0.5)
     assert g.support_depth(np.array([[0.0, 0.0]]), 0.002) == pytest.approx(0.002)
-    assert g._segment_distance(np.array([2.0, 1.0]), np.array([0.0, 0.0]), np.array([1.0, 0.0])) == \
-        pytest.approx(math.sqrt(2))
-    assert g._segment_distance(np.array([-1.0, 1.0]), np.array([0.0, 0.0]), np.array([1.0, 0.0])) == \
-        pytest.approx(math.sqrt(2))
+    assert g.support_margin(np.array([[0.0, 0.0], [1.0, 0.0]]), (2.0, 1.0), 0.0) == pytest.approx(-math.sqrt(2))
+    assert g.support_margin(np.array([[0.0, 0.0], [1.0, 0.0]]), (-1.0, 1.0), 0.0) == pytest.approx(-math.sqrt(2))
+    assert g.support_margin(np.array([[0.0, 0.0], [0.0, 0.0]]), (0.3, 0.4), 0.0) == pytest.approx(-0.5)
 
 
 @settings(max_examples=40, deadline=None)
