@@ -74,6 +74,7 @@ class Collator:
         *,
         k: int,
         prompt_style: str,
+        prompt_template: str = "seed",
         visual_target: Optional[Callable[[object], torch.Tensor]] = None,  # path -> Z_gt [K, d_E]
     ):
         self.processor = processor
@@ -81,6 +82,7 @@ class Collator:
         self.vt = vt_ids
         self.k = k
         self.prompt_style = prompt_style
+        self.prompt_template = prompt_template
         self.visual_target = visual_target
         self.end_id = self.tokenizer.convert_tokens_to_ids(END_OF_TURN)
         if self.end_id is None or self.tokenizer.convert_ids_to_tokens(self.end_id) != END_OF_TURN:
@@ -89,14 +91,21 @@ class Collator:
 
     # ---- one example ---------------------------------------------------------------------------------------------
     def prompt_batch(self, example: TrainingExample):
-        """The processor's output for the user turn: exactly what the runtime prefills."""
+        """The processor's output for the user turn: exactly what the runtime prefills (a perception example's
+        user turn is the image and its question)."""
         record = example.record
+        if example.is_perception:
+            return self.processor.apply_chat_template(
+                prompt_messages(load_image(example.image_path), record.question), add_generation_prompt=True,
+                tokenize=True, return_dict=True, return_tensors="pt",
+            )
         prompt = build_prompt(
             self.prompt_style,  # type: ignore[arg-type]
             goal=record.goal,
             objects=record.objects,
             constraints=record.constraints,
             n_arms=record.n_arms,
+            template=self.prompt_template,  # type: ignore[arg-type]
         )
         return self.processor.apply_chat_template(
             prompt_messages(load_image(example.image_path), prompt),
@@ -110,10 +119,13 @@ class Collator:
         record = example.record
         prompt = self.prompt_batch(example)
         prompt_ids = prompt["input_ids"][0].tolist()
-        answer_at = answer_offset(record.trace, self.prompt_style)
+        if example.is_perception:  # the whole answer is supervised, as a plan is
+            target, answer_at = record.answer, 0
+        else:
+            target, answer_at = record.trace, answer_offset(record.trace, self.prompt_style)
         if answer_at < 0:
             raise DataError(f"example {record.id}: the trace has no answer section for the {self.prompt_style} style")
-        assistant = self.tokenizer(record.trace + END_OF_TURN, add_special_tokens=False, return_offsets_mapping=True)
+        assistant = self.tokenizer(target + END_OF_TURN, add_special_tokens=False, return_offsets_mapping=True)
         ids = assistant["input_ids"]
         labels, trace_mask, plan_mask = [], [], []
         for token, (start, _) in zip(ids, assistant["offset_mapping"]):

@@ -2,6 +2,7 @@
 
     python -m sim_harness datagen --suite containment/train --n 2000 --seed 0 --workers 2 --out data/contain
     python -m sim_harness datagen variant --src data/contain --modality adaptive --share 0.5 --out data/contain-50
+    python -m sim_harness datagen perception --src data/contain --out data/contain-perception
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def datagen(
     out: Annotated[Optional[Path], typer.Option(help="Dataset folder (resumed when it exists).")] = None,
     image_size: Annotated[int, typer.Option(help="Square image side in pixels.")] = 448,
     mid_episode: Annotated[bool, typer.Option(help="Also make examples from every intermediate state.")] = True,
+    widen: Annotated[bool, typer.Option(help="Move each reference place point to where it has room to spare.")] = True,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Generate a dataset folder from a suite's expert demonstrations (resumable, deterministic by seed), with its
@@ -54,7 +56,7 @@ def datagen(
         _fail("datagen needs --suite and --out (or a subcommand: variant)")
     try:
         config = GenerationConfig(suite=suite, n=n, seed=seed, workers=workers, image_size=image_size,
-                                  mid_episode=mid_episode)
+                                  mid_episode=mid_episode, widen=widen)
         stats = generate(config, out, progress=progress)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
@@ -100,3 +102,20 @@ def variant(
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(_summary(stats))
+
+
+@app.command()
+def perception(
+    src: Annotated[Path, typer.Option(help="A generated dataset folder.")],
+    out: Annotated[Path, typer.Option(help="Where to write the perception examples.")],
+    n: Annotated[Optional[int], typer.Option(help="Examples (default: one per rendered state of every demonstration).")] = None,
+) -> None:
+    """Write scene-description examples (object points, contents, where a held object fits) from a dataset's
+    rendered states, for pretraining a base that sees; no simulation, images are linked."""
+    from .perception import write_perception
+
+    try:
+        stats = write_perception(src, out, n=n)
+    except (DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(json.dumps(stats))
