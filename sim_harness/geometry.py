@@ -72,6 +72,11 @@ class Rect:
     def shifted(self, dx: float, dy: float) -> "Rect":
         return replace(self, cx=self.cx + dx, cy=self.cy + dy)
 
+    def farthest_from(self, px: float, py: float) -> float:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return max(math.hypot(self.cx + c * a - s * b - px, self.cy + s * a + c * b - py)
+                   for a in (-self.hx, self.hx) for b in (-self.hy, self.hy))
+
 
 @dataclass(frozen=True)
 class Disk:
@@ -84,6 +89,9 @@ class Disk:
 
     def shifted(self, dx: float, dy: float) -> "Disk":
         return replace(self, cx=self.cx + dx, cy=self.cy + dy)
+
+    def farthest_from(self, px: float, py: float) -> float:
+        return math.hypot(self.cx - px, self.cy - py) + self.r
 
 
 @dataclass(frozen=True)
@@ -105,6 +113,9 @@ class Stadium:
 
     def shifted(self, dx: float, dy: float) -> "Stadium":
         return replace(self, x0=self.x0 + dx, y0=self.y0 + dy, x1=self.x1 + dx, y1=self.y1 + dy)
+
+    def farthest_from(self, px: float, py: float) -> float:
+        return max(math.hypot(self.x0 - px, self.y0 - py), math.hypot(self.x1 - px, self.y1 - py)) + self.r
 
 
 Shape2D = Rect | Disk | Stadium
@@ -137,6 +148,10 @@ class Footprint:
         for s in self.shapes:
             out |= s.covers(x, y, dilate)
         return out
+
+    def farthest_from(self, px: float, py: float) -> float:
+        """The largest distance from (px, py) to any point of the exact shapes."""
+        return max(s.farthest_from(px, py) for s in self.shapes)
 
 
 @dataclass(frozen=True)
@@ -348,3 +363,76 @@ def pack(
 ) -> Optional[dict[str, tuple[float, float]]]:
     """The first arrangement ``packings`` finds, or None when the footprints cannot all be fitted."""
     return next(packings(footprints, region, occupants, margin), None)
+
+
+def fit_in_disk(footprint: Footprint, cx: float, cy: float, radius: float, aim: tuple[float, float]
+                ) -> Optional[tuple[float, float]]:
+    """The box-centre position nearest ``aim`` on the segment from ``aim`` to the disk's centre at which the
+    footprint's exact shapes lie inside the disk (cx, cy, radius); None when it fits nowhere on it."""
+    def fits_at(t: float) -> bool:
+        x, y = aim[0] + t * (cx - aim[0]), aim[1] + t * (cy - aim[1])
+        return footprint.moved_to(x, y).farthest_from(cx, cy) <= radius
+
+    if fits_at(0.0):
+        return aim
+    if not fits_at(1.0):
+        return None
+    lo, hi = 0.0, 1.0  # moving towards the centre only brings every point of the footprint nearer to it
+    for _ in range(30):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if fits_at(mid) else (mid, hi)
+    return aim[0] + hi * (cx - aim[0]), aim[1] + hi * (cy - aim[1])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Support: where an object touches what holds it up, and how far its centre of mass is inside that
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """The convex hull (counter-clockwise, no repeated or collinear vertices) of (N, 2) points: (M, 2), M <= N;
+    one point or a segment's two ends when the points do not span an area."""
+    pts = np.unique(np.asarray(points, dtype=float).reshape(-1, 2), axis=0)  # sorted by x, then y
+    if len(pts) <= 2:
+        return pts
+    # A hull vertex is the lowest or the highest point of its x: keep those (contacts come in grid columns).
+    first = np.r_[True, pts[1:, 0] != pts[:-1, 0]]
+    last = np.r_[pts[1:, 0] != pts[:-1, 0], True]
+    candidates = [tuple(q) for q in pts[first | last].tolist()]
+
+    def chain(seq: list) -> list:
+        out: list = []
+        for qx, qy in seq:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (qy - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (qx - out[-2][0])) <= 0:
+                out.pop()
+            out.append((qx, qy))
+        return out
+
+    lower, upper = chain(candidates), chain(candidates[::-1])
+    return np.asarray(lower[:-1] + upper[:-1])
+
+
+def _hull_margin(hull: np.ndarray, p: np.ndarray, radius: float) -> float:
+    if len(hull) == 1:
+        return radius - float(np.linalg.norm(p - hull[0]))
+    a, b = hull, np.roll(hull, -1, axis=0)
+    if len(hull) == 2:
+        a, b = hull[:1], hull[1:]
+    ab, ap = b - a, p - a
+    denom = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", ap, ab) / np.where(denom > 0, denom, 1.0), 0.0, 1.0)
+    distance = float(np.min(np.linalg.norm(ap - t[:, None] * ab, axis=1)))
+    inside = len(hull) >= 3 and bool(np.all(ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0] >= 0))
+    return radius + (distance if inside else -distance)
+
+
+def support_margin(contacts: np.ndarray, point: tuple[float, float], radius: float) -> float:
+    """Signed distance of ``point`` inside the support region: the convex hull of the contact points, each taken as
+    a disk of ``radius`` (so a single contact or a line of contacts still has a region). Negative outside."""
+    return _hull_margin(convex_hull(contacts), np.asarray(point, dtype=float), radius)
+
+
+def support_depth(contacts: np.ndarray, radius: float) -> float:
+    """How deep inside its own support region the region's centroid lies (a measure of the region's size)."""
+    hull = convex_hull(contacts)
+    return _hull_margin(hull, hull.mean(axis=0), radius)
