@@ -34,7 +34,7 @@ def free_port() -> int:
         (["eval", "--suite", "containment/id", "--endpoint", "http://127.0.0.1:{port}", "--ready-timeout-s", "0.3",
           "--out", "{out}"], "is not a usable planner server"),
         (["eval", "--suite", "containment/id", "--mode", "sometimes", "--endpoint", "http://x", "--out", "{out}"],
-         "adaptive, always or never"),
+         "adaptive, always, never or oracle"),
         (["expert", "--suite", "containment/id", "--episodes", "0", "--out", "{out}"], "--episodes must be >= 1"),
         (["eval", "--suite", "containment/id", "--option", "novalue", "--harness-planner", "expert", "--out",
           "{out}"], "expected KEY=VALUE"),

@@ -210,7 +210,7 @@ def test_a_hub_base_that_is_not_cached_is_a_clear_error_not_a_download(tiny_chec
     manifest = Manifest.load(root)
     manifest.base_model = "Qwen/Qwen3-VL-8B-Instruct"
     manifest.save(root)
-    with pytest.raises(ModelLoadError, match="download it first"):
+    with pytest.raises(ModelLoadError, match="nothing is downloaded unless allow_download is set"):
         load_planner_model(root)
 
 
