@@ -6,7 +6,7 @@ Data flows one way, each step through the project's own CLI or API:
   1. reference-trace datasets of containment/train and sorting/train, and held-out ones of the id splits under
      another seed (python -m sim_harness datagen), with their `always`, `text` and `perception` variants
   2. a tokenizer trained on every prompt (both templates) and trace of them, and a random tiny Qwen3-VL base
-  3. the base's pretraining on scene descriptions: where objects are, what holds what, where things fit
+  3. the base's pretraining on perception answers: where objects are, what holds what, where things fit
   4. apivot-tiny (the three-stage curriculum) and text-tiny (text-only SFT), both from that base, side by side
   5. the shipped folders: checkpoints/tiny-base (the base, servable as the no-adapter text-prompt baseline),
      checkpoints/apivot-tiny and checkpoints/text-tiny (adapters + f_phi naming ../tiny-base/base)
@@ -114,8 +114,9 @@ def package_base(pretrain_run: Path, dest: Path) -> None:
         pretrain.model_copy(update={
             "name": "tiny-base",
             "base_model": "base",
-            "notes": "Tiny Qwen3-VL base, pretrained here on text-only traces of containment/train and sorting/train "
-                     "(make tiny-checkpoints); with no adapter and the text prompt it is the seed's base-VLM baseline.",
+            "notes": "Tiny Qwen3-VL base, pretrained here on perception questions about renders of containment/train "
+                     "and sorting/train (make tiny-checkpoints); with no adapter and the text prompt it is the "
+                     "seed's base-VLM baseline.",
         }).save(tmp)
 
     _copy_into_place(build, dest / "tiny-base")

@@ -4,8 +4,8 @@
                                      [--servers 2] [--with-base] [--only NAME ...]
 
 One pool of run folders under --runs feeds both reports:
-- results (containment/id, sorting/id, storing_leftovers/id; --episodes each): apivot-tiny in its three inference
-  modes (adaptive, always, never), text-tiny (the text-finetuning baseline), the expert, and with --with-base the
+- results (containment/id, sorting/id, storing_leftovers/id; --episodes each): apivot-tiny in its inference modes
+  (adaptive, always, never, and oracle: the visual thoughts replaced by the encoded ground-truth future images), text-tiny (the text-finetuning baseline), the expert, and with --with-base the
   tiny base with no adapter (the seed's base-VLM row);
 - baselines (containment/id, sorting/id): the expert, Random, Fast Downward, the text-prompt tiny (text-tiny) and
   VLM-TAMP-style with text-tiny as its VLM (--baseline-episodes each; the expert and text-tiny runs are shared).
@@ -60,7 +60,7 @@ def plan_runs(episodes: int, baseline_episodes: int, with_base: bool) -> list[Ru
         shared = ("results", "baselines") if both else ("results",)
         n = max(episodes, baseline_episodes) if both else episodes
         runs.append(RunSpec(f"expert-{tag}", n, ("expert", "--suite", suite, "--label", "expert"), None, shared))
-        for mode in ("adaptive", "always", "never"):
+        for mode in ("adaptive", "always", "never", "oracle"):  # oracle: ground-truth future images (privileged)
             runs.append(RunSpec(f"apivot-{mode}-{tag}", episodes, (
                 "eval", "--suite", suite, "--mode", mode, "--label", f"apivot-tiny ({mode})"), "apivot-tiny",
                 ("results",)))
