@@ -8,7 +8,7 @@ ALSO_SERVE ?= text-tiny=checkpoints/text-tiny
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: setup test test-fast serve demo tiny-checkpoints results openapi clean
+.PHONY: setup test test-slow serve demo tiny-checkpoints results openapi clean
 
 setup: $(STAMP)
 
@@ -17,11 +17,13 @@ $(STAMP): pyproject.toml client/pyproject.toml constraints.txt
 	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e ./client -e '.[dev]'
 	touch $@
 
+# The suite (under 10 minutes on 2 cores); the checks marked slow (full-width 8B layers, data-parallel training,
+# compiled steps, resume trajectories: minutes each) run in test-slow, and CI runs both.
 test: setup
-	$(PY) -m pytest -q
-
-test-fast: setup
 	$(PY) -m pytest -q -m "not slow"
+
+test-slow: setup
+	$(PY) -m pytest -q -m slow
 
 # The default planner first; text-tiny (the text-finetuning baseline) beside it, chosen per request by `planner`
 # (ALSO_SERVE= serves CHECKPOINT alone).
