@@ -3,8 +3,8 @@
     python scripts/make_tiny_checkpoints.py [--config configs/tiny/pipeline.toml]
 
 Data flows one way, each step through the project's own CLI or API:
-  1. reference-trace datasets of containment/train and sorting/train, and held-out ones of the id splits under
-     another seed (python -m sim_harness datagen), with their `always`, `text` and `perception` variants
+  1. the reference-trace datasets the config lists (python -m sim_harness datagen; the shipped recipe's are
+     containment/train and sorting/train), with their `always`, `text` and `perception` variants
   2. a tokenizer trained on every prompt (both templates) and trace of them, and a random tiny Qwen3-VL base
   3. the base's pretraining on perception answers: where objects are, what holds what, where things fit
   4. apivot-tiny (the three-stage curriculum) and text-tiny (text-only SFT), both from that base, side by side
@@ -146,6 +146,16 @@ def package(runs: dict[str, Path], dest: Path) -> None:
     package_adapter(runs["text"], "text-tiny", dest)
 
 
+def variant_folder(data: Path, name: str, variant: str) -> Path:
+    """Where a dataset's variant is written (its source is data / name)."""
+    return data / f"{name}-{variant}"
+
+
+def run_folders(configs: dict[str, str]) -> dict[str, Path]:
+    """Each training run's folder (its config's `out`), by its key in the pipeline."""
+    return {key: ROOT / tomllib.loads((ROOT / config).read_text())["out"] for key, config in configs.items()}
+
+
 def _datasets(cfg: dict, data: Path, timings: Timings) -> list[Path]:
     """Every dataset and variant of the recipe; returns the folders whose prompts and traces the tokenizer reads."""
     folders = []
@@ -164,7 +174,7 @@ def _datasets(cfg: dict, data: Path, timings: Timings) -> list[Path]:
                      "--threshold", wanted, "--out", str(src)), marker.write_text(wanted)))
         folders.append(src)
         for variant in ds.get("variants", []):
-            out = data / f"{ds['name']}-{variant}"
+            out = variant_folder(data, ds["name"], variant)
             args = (["perception", "--src", str(src), "--out", str(out)] if variant == "perception" else
                     ["variant", "--src", str(src), "--modality", variant, "--out", str(out)])
             timings.step(f"variant {out.name}", _complete_dataset(out), lambda args=args: _run(
@@ -175,7 +185,7 @@ def _datasets(cfg: dict, data: Path, timings: Timings) -> list[Path]:
 
 def _train(waves: list[list[str]], configs: dict[str, str], timings: Timings) -> dict[str, Path]:
     """The training runs, wave by wave; the runs of one wave train side by side (each its own process)."""
-    runs = {key: ROOT / tomllib.loads((ROOT / config).read_text())["out"] for key, config in configs.items()}
+    runs = run_folders(configs)
     for wave in waves:
         todo = [key for key in wave if not _complete_checkpoint(runs[key])]
         for key in sorted(set(wave) - set(todo)):

@@ -5,8 +5,9 @@
 
 One pool of run folders under --runs feeds both reports:
 - results (containment/id, sorting/id, storing_leftovers/id; --episodes each): apivot-tiny in its inference modes
-  (adaptive, always, never, and oracle: the visual thoughts replaced by the encoded ground-truth future images), text-tiny (the text-finetuning baseline), the expert, and with --with-base the
-  tiny base with no adapter (the seed's base-VLM row);
+  (adaptive, always, never, and oracle: the visual thoughts replaced by the encoded ground-truth future images),
+  text-tiny (the text-finetuning baseline), the expert, and with --with-base the tiny base with no adapter (the
+  seed's base-VLM row);
 - baselines (containment/id, sorting/id): the expert, Random, Fast Downward, the text-prompt tiny (text-tiny) and
   VLM-TAMP-style with text-tiny as its VLM (--baseline-episodes each; the expert and text-tiny runs are shared).
 
