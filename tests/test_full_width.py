@@ -1,11 +1,16 @@
 """The 8B at full width on a CPU: Qwen3-VL-8B's published config with its depth cut (2 text layers, 4 vision blocks,
 DeepStack at ViT blocks 1 and 2), random bf16 weights, the real tokenizer and image settings, through the ordinary
-path: one LoRA (r 16) optimizer step of each curriculum stage, then `python -m server --device cpu --dtype bfloat16`
+path: one LoRA (r 16) optimizer step of each curriculum stage, then `python -m server --device cpu --dtype float32`
 loading the result (manifest -> base -> adapter) and answering POST /plan with a visual thought.
 
+It computes in float32: on a CPU without bf16 matrix units (AVX2 only, like the CI machine) a bf16 matmul at these
+widths runs some hundred times slower than float32 (512x4096 @ 4096x4096: 61 s against 0.2 s here), which took this
+test past CI's time limit. The bf16 paths are tested at tiny width (test_server_devices, test_compile_check,
+test_training's bf16 step).
+
 What the tiny widths cannot show shows here: the 151,936 vocabulary rows and the visual-thought tokens in its
-unused rows 151,669..151,671, the untied head, bf16 casts, M-RoPE sections [24, 20, 20], DeepStack's indexes, and
-4096-wide latents. About 3.7 GB of weights; the test process and the server hold them one after the other.
+unused rows 151,669..151,671, the untied head, bf16 shards upcast on load, M-RoPE sections [24, 20, 20], DeepStack's indexes, and
+4096-wide latents. About 3.7 GB of weights on disk, 7.4 GB in float32; the test process and the server hold them one after the other.
 """
 
 from __future__ import annotations
@@ -51,10 +56,10 @@ def full_width(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def trained(full_width, training_data, tmp_path_factory) -> Path:  # noqa: F811
-    """One LoRA step of each of the seed's three stages, in bf16, batch 1."""
+    """One LoRA step of each of the seed's three stages, float32 over the bf16 shards, batch 1."""
     out = tmp_path_factory.mktemp("full-width-run") / "apivot-8b-cut"
     config = TrainConfig(
-        name="apivot-8b-cut", base_model=str(full_width), out=str(out), device="cpu", dtype="bfloat16",
+        name="apivot-8b-cut", base_model=str(full_width), out=str(out), device="cpu", dtype="float32",
         torch_threads=2, save_every=10, optim={"lr": 1e-4, "batch_size": 1, "grad_accum": 1, "max_steps": 1},
         stages=[StageConfig(name="comprehension", data=str(training_data["always"]), inject_targets=True),
                 StageConfig(name="generation", data=str(training_data["always"]), lambda_vis=5.0),
@@ -111,7 +116,7 @@ def _prefer_visual_thoughts(run: Path) -> int:
     """A random model never writes <|vt_start|> itself. Point the adapter's trained lm_head row of <|vt_start|> at
     twice the row of the model's first greedy token: its logit is then twice that token's, so the plan starts with
     a visual thought. Returns that token."""
-    planner = load_planner(run, device="cpu", dtype="bfloat16")  # what the server loads: base + merged adapter
+    planner = load_planner(run, device="cpu", dtype="float32")  # what the server loads: base + merged adapter
     request = PlanRequest(goal=GOAL, image="-", objects=OBJECTS)
     image = Image.open(io.BytesIO(png_bytes())).convert("RGB")
     batch = planner.decoder.encode_prompt(image, planner.prompt(request))
@@ -131,7 +136,7 @@ def test_the_trained_checkpoint_plans_with_a_visual_thought_over_http(trained, t
     _prefer_visual_thoughts(trained)
     port, log = free_port(), tmp_path / "server.log"
     with log.open("w") as sink, subprocess.Popen(
-        [sys.executable, "-m", "server", "--checkpoint", str(trained), "--device", "cpu", "--dtype", "bfloat16",
+        [sys.executable, "-m", "server", "--checkpoint", str(trained), "--device", "cpu", "--dtype", "float32",
          "--port", str(port), "--torch-threads", "2"], cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT) as process:
         url = f"http://127.0.0.1:{port}"
         try:

@@ -175,6 +175,22 @@ def test_skipping_a_stage_chains_the_ones_left(tiny_checkpoint, training_data, t
     assert {r["stage"] for r in read_metrics(out / "run" / "metrics.jsonl")} == {"comprehension", "adaptive"}
 
 
+def test_one_step_of_each_stage_in_bfloat16(tiny_checkpoint, training_data, tmp_path):
+    """bf16 training at tiny width (the full-width test computes in float32, see its docstring): each stage's
+    losses finite and positive, and the result served in bf16."""
+    out = tmp_path / "bf16"
+    config = tiny_config(tiny_checkpoint, out, training_data, dtype="bfloat16",
+                         optim={"lr": 5e-3, "batch_size": 1, "grad_accum": 1, "max_steps": 1, "warmup_ratio": 0.0})
+    assert run_curriculum(config, progress=False) == out
+    records = read_metrics(out / "run" / "metrics.jsonl")
+    assert [r["stage"] for r in records] == ["comprehension", "generation", "adaptive"]
+    for r in records:
+        assert r["loss"] > 0 and r["ce_plan"] > 0 and 0 < r["grad_norm"] < float("inf")
+    assert all(0 < r["l_vis"] <= 2 for r in records[1:])
+    planner = load_planner(out, dtype="bfloat16")
+    assert planner.bundle.dtype == torch.bfloat16
+
+
 def test_text_sft_as_a_full_fine_tune_writes_a_plain_base(tiny_checkpoint, training_data, tmp_path):
     out = tmp_path / "text-base"
     config = tiny_config(
