@@ -71,3 +71,31 @@ def test_harness_mode_oracle_sends_the_experts_future_images(server, tmp_path):
     assert manifest.planner_info["privileged"] is True
     steps = read_steps(out)
     assert steps and all(s.response_id is not None for s in steps)  # every call was answered: images were sent
+
+
+def test_the_oracle_futures_walk_the_experts_plan_and_match_the_real_scene():
+    """The loop renders the expert's futures once and walks them: each image is the scene the executed subgoal
+    really leads to, a subgoal done leaves the images, and any other action drops them."""
+    import numpy as np
+
+    from sim_harness.env import KitchenEnv
+    from sim_harness.evaluation.planners import OracleFutures
+    from sim_harness.suites import make_instance
+
+    env = KitchenEnv(make_instance("containment/id", 0, 0), image_size=64)
+    try:
+        futures = OracleFutures.plan_from(env)
+        plan, images = list(futures.plan), futures.images()
+        assert len(plan) >= 2 and len(images) == len(futures.ends) >= 1
+        end = futures.ends[0]
+        for action in plan[: end + 1]:
+            assert env.step(action).ok
+            assert futures.advance(action, True) is (futures.done < len(plan))
+        assert np.array_equal(env.observe().rgb, images[0])  # the rendered future is the real one
+        assert len(futures.images()) == len(images) - 1
+        assert [np.array_equal(a, b) for a, b in zip(futures.images(), images[1:])] == [True] * (len(images) - 1)
+        assert futures.advance(plan[0], False) is False  # a failed action leaves the plan
+        assert futures.advance(plan[0], True) is False  # so does one that is not the plan's next
+        assert futures.advance(None, True) is False
+    finally:
+        env.close()

@@ -266,22 +266,53 @@ def oracle_images(env: "KitchenEnv") -> list:
     """Mode oracle's privileged input: the scene after each subgoal of the expert's plan from the current state
     (as training's future images: the reference plan with widened places, one image per open or pick-place), RGB
     arrays; the env is left as it was. Empty when the expert has no plan from here (the planner then generates)."""
-    from sim_harness.datagen.clearance import widened_plan
-    from sim_harness.datagen.skeleton import pair_subgoal_actions
-    from sim_harness.expert import ExpertPlanner, NoPlanFound
+    return OracleFutures.plan_from(env).images()
 
-    try:
-        plan = widened_plan(env, ExpertPlanner())
-    except (NoPlanFound, RuntimeError):
-        return []
-    ends = {group[-1] for group in pair_subgoal_actions(plan)}
-    images = []
-    with env.snapshot():
-        for i, action in enumerate(plan):
-            env.step(action)
-            if i in ends:
-                images.append(env.observe().rgb)
-    return images
+
+@dataclass
+class OracleFutures:
+    """The expert's widened plan from some state and the scene after each of its subgoals, rendered once.
+
+    Widening the plan's places searches for comfortable spots by trying placements (4 to 9 s an episode state
+    here, against milliseconds for the model's call), so the closed loop keeps one and walks it: when the action
+    executed is the plan's next action and succeeds, the state is the one the rollout passed through, and what
+    is left of the plan is still the expert's plan from there. Any other outcome drops it; the next call plans
+    again from the state as it is."""
+
+    plan: list
+    ends: list[int]  # the index of each subgoal's last action, ascending, one per image
+    rendered: list
+    done: int = 0  # actions of the plan executed so far
+
+    @classmethod
+    def plan_from(cls, env: "KitchenEnv") -> "OracleFutures":
+        from sim_harness.datagen.clearance import widened_plan
+        from sim_harness.datagen.skeleton import pair_subgoal_actions
+        from sim_harness.expert import ExpertPlanner, NoPlanFound
+
+        try:
+            plan = widened_plan(env, ExpertPlanner())
+        except (NoPlanFound, RuntimeError):
+            return cls(plan=[], ends=[], rendered=[])
+        ends = sorted(group[-1] for group in pair_subgoal_actions(plan))
+        rendered = []
+        with env.snapshot():
+            for i, action in enumerate(plan):
+                env.step(action)
+                if i in ends:
+                    rendered.append(env.observe().rgb)
+        return cls(plan=plan, ends=ends, rendered=rendered)
+
+    def images(self) -> list:
+        """The scenes after the subgoals not yet complete."""
+        return [image for end, image in zip(self.ends, self.rendered) if end >= self.done]
+
+    def advance(self, action: Any, ok: bool) -> bool:
+        """Follow an executed action; False: it left the plan, and these futures no longer hold."""
+        if not ok or action is None or self.done >= len(self.plan) or str(action) != str(self.plan[self.done]):
+            return False
+        self.done += 1
+        return self.done < len(self.plan)
 
 
 @register_planner("endpoint")
@@ -326,6 +357,7 @@ class EndpointPlanner(EpisodePlanner):
         self.fresh_seed = not (config.temperature == 0 and self.info.kind in self.SEED_INDEPENDENT_KINDS)
         self._outage = Outage(config.endpoint, config.endpoint_timeout_s, config.backoff_s)
         self._prepared: Optional[tuple[str, int, Any]] = None  # (episode id, step, request) built by request_key
+        self._oracle: Optional[OracleFutures] = None  # mode oracle: the expert's futures from the current state
 
     @classmethod
     def from_config(cls, config: PlannerConfig) -> "EndpointPlanner":
@@ -372,10 +404,22 @@ class EndpointPlanner(EpisodePlanner):
             request_id=episode.request_id(step),
             episode_id=episode.episode_id,
             step=step,
-            oracle_images=oracle_images(episode.env) if self.config.mode == "oracle" else None,
+            oracle_images=self._oracle_images(episode) if self.config.mode == "oracle" else None,
         )
         self._prepared = (episode.episode_id, step, request)
         return request
+
+    def start_episode(self, episode: Episode) -> None:
+        self._oracle = None
+
+    def _oracle_images(self, episode: Episode) -> list:
+        if self._oracle is None:
+            self._oracle = OracleFutures.plan_from(episode.env)
+        return self._oracle.images()
+
+    def record_result(self, episode: Episode, step: int, action: Any, ok: bool) -> None:
+        if self._oracle is not None and not self._oracle.advance(action, ok):
+            self._oracle = None
 
     def request_key(self, observation: Any, episode: Episode, step: int) -> Optional[str]:
         import hashlib
