@@ -75,6 +75,10 @@ def test_pick_place_pairs_are_grouped_by_object_even_when_two_arms_interleave():
         pair_subgoal_actions(plan[:1] + plan[3:4])
     with pytest.raises(ValueError, match="ends holding"):
         pair_subgoal_actions(plan[:2])
+    # From mid-episode, with bowl_1 already in hand: its place is a subgoal of its own.
+    assert pair_subgoal_actions(plan[2:], held_at_start=["bowl_1"]) == [(0, 1), (2,)]
+    with pytest.raises(ValueError, match="ends holding"):
+        pair_subgoal_actions(plan[2:4], held_at_start=["bowl_1"])
 
 
 def test_threshold_search_hits_the_share_it_can_and_caps_the_rest():

@@ -94,6 +94,11 @@ def test_the_oracle_futures_walk_the_experts_plan_and_match_the_real_scene():
         assert np.array_equal(env.observe().rgb, images[0])  # the rendered future is the real one
         assert len(futures.images()) == len(images) - 1
         assert [np.array_equal(a, b) for a, b in zip(futures.images(), images[1:])] == [True] * (len(images) - 1)
+        pick = next(i for i in range(end + 1, len(plan)) if plan[i].op == "pick")
+        for action in plan[end + 1 : pick + 1]:
+            assert env.step(action).ok and futures.advance(action, True)
+        held = OracleFutures.plan_from(env)  # planned afresh with an object in hand: its place is a subgoal alone
+        assert held.plan[0].op == "place" and len(held.images()) == len(futures.images())
         assert futures.advance(plan[0], False) is False  # a failed action leaves the plan
         assert futures.advance(plan[0], True) is False  # so does one that is not the plan's next
         assert futures.advance(None, True) is False

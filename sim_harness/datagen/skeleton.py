@@ -120,11 +120,13 @@ class Subgoal(_Record):
         return self.actions[-1]
 
 
-def pair_subgoal_actions(plan: Sequence[Action]) -> list[tuple[int, ...]]:
+def pair_subgoal_actions(plan: Sequence[Action], held_at_start: Sequence[str] = ()) -> list[tuple[int, ...]]:
     """Group a plan's action indices into subgoals: ``(open,)`` or ``(pick, place)`` of one object, in the order the
-    subgoals complete. With two arms a pick may be followed by another pick before its place; pairing is by object."""
+    subgoals complete. With two arms a pick may be followed by another pick before its place; pairing is by object.
+    ``held_at_start``: objects in hand before the plan (a plan from mid-episode), whose place completes a subgoal
+    alone, ``(place,)``."""
     groups: list[tuple[int, ...]] = []
-    held: dict[str, int] = {}
+    held: dict[str, Optional[int]] = dict.fromkeys(held_at_start)
     for i, action in enumerate(plan):
         if action.op == "open":
             groups.append((i,))
@@ -133,7 +135,8 @@ def pair_subgoal_actions(plan: Sequence[Action]) -> list[tuple[int, ...]]:
                 raise ValueError(f"action {i + 1} picks {action.object}, which is already held")
             held[action.object] = i
         elif action.object in held:
-            groups.append((held.pop(action.object), i))
+            picked = held.pop(action.object)
+            groups.append((i,) if picked is None else (picked, i))
         else:
             raise ValueError(f"action {i + 1} places {action.object}, which was never picked")
     if held:

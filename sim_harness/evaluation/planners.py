@@ -294,7 +294,7 @@ class OracleFutures:
             plan = widened_plan(env, ExpertPlanner())
         except (NoPlanFound, RuntimeError):
             return cls(plan=[], ends=[], rendered=[])
-        ends = sorted(group[-1] for group in pair_subgoal_actions(plan))
+        ends = sorted(group[-1] for group in pair_subgoal_actions(plan, held_at_start=env.held()))
         rendered = []
         with env.snapshot():
             for i, action in enumerate(plan):
