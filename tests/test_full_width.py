@@ -3,9 +3,10 @@ DeepStack at ViT blocks 1 and 2), random bf16 weights, the real tokenizer and im
 path: one LoRA (r 16) optimizer step of each curriculum stage, then `python -m server --device cpu --dtype float32`
 loading the result (manifest -> base -> adapter) and answering POST /plan with a visual thought.
 
-It computes in float32: on a CPU without bf16 matrix units (AVX2 only, like the CI machine) a bf16 matmul at these
-widths runs some hundred times slower than float32 (512x4096 @ 4096x4096: 61 s against 0.2 s here), which took this
-test past CI's time limit. The bf16 paths are tested at tiny width (test_server_devices, test_compile_check,
+It computes in float32: on a CPU without bf16 matrix units (AVX2 only, like the CI machine) bf16 matmuls at these
+widths run 4-300x slower than float32 depending on the operands' layout (one thread here: `a @ b`, 512x4096 by
+4096x4096, 72 s against 0.26 s; its backward 4.7 s against 0.54 s; `F.linear` 256x4096 by 4096x4096, 0.98 s against
+0.14 s), which took this test past CI's time limit. The bf16 paths are tested at tiny width (test_server_devices, test_compile_check,
 test_training's bf16 step).
 
 What the tiny widths cannot show shows here: the 151,936 vocabulary rows and the visual-thought tokens in its
