@@ -167,6 +167,8 @@ def main() -> None:
     parser.add_argument("--queue-size", type=int, default=4)
     parser.add_argument("--request-timeout-s", type=float, default=20.0)
     parser.add_argument("--alone", type=int, default=20, help="Valid requests sent alone first (the baseline).")
+    parser.add_argument("--heap-trim-s", type=float, default=None,
+                        help="The server's --heap-trim-s (default: the server's; 0: never trim, the memory baseline).")
     args = parser.parse_args()
     if not 0 < args.minutes <= 60:
         parser.error("--minutes must be in (0, 60]")
@@ -177,7 +179,8 @@ def main() -> None:
         [sys.executable, "-m", "server", "--checkpoint", str(MODEL), "--checkpoint", f"floor={RANDOM}",
          "--host", "127.0.0.1", "--port", str(port), "--queue-size", str(args.queue_size),
          "--request-timeout-s", str(args.request_timeout_s), "--max-body-bytes", str(256 << 10),
-         "--torch-threads", "1", "--log-level", "warning"],
+         "--torch-threads", "1", "--log-level", "warning",
+         *([] if args.heap_trim_s is None else ["--heap-trim-s", str(args.heap_trim_s)])],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     url = f"http://127.0.0.1:{port}"
@@ -219,6 +222,7 @@ def main() -> None:
         "minutes": args.minutes,
         "concurrency": args.concurrency,
         "queue_size": args.queue_size,
+        "heap_trim_s": args.heap_trim_s,
         "responses": sum(soak.statuses.values()),
         "status_counts": {str(k): v for k, v in sorted(soak.statuses.items())},
         "abandoned": soak.abandoned,

@@ -72,6 +72,10 @@ def serve(
         DEFAULTS.verify_checkpoints,
         help="Check every checkpoint's files against the hash manifest written when it was saved (slower start).",
     ),
+    heap_trim_s: float = typer.Option(
+        DEFAULTS.heap_trim_s,
+        help="Seconds between returns of freed heap memory to the OS while calls end (glibc malloc_trim; 0: never).",
+    ),
 ) -> None:
     if ctx.invoked_subcommand is not None:
         return
@@ -101,6 +105,7 @@ def serve(
         max_connections=max_connections,
         shutdown_grace_s=shutdown_grace_s,
         verify_checkpoints=verify_checkpoints,
+        heap_trim_s=heap_trim_s,
     )
     try:
         app = create_app(config)

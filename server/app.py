@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import importlib.metadata
 import platform
@@ -68,7 +69,12 @@ def create_app(config: Optional[ServerConfig] = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         service.start_loading()
-        yield
+        trimmer = asyncio.ensure_future(service.trim_heap(config.heap_trim_s)) if config.heap_trim_s else None
+        try:
+            yield
+        finally:
+            if trimmer is not None:
+                trimmer.cancel()
         await anyio.to_thread.run_sync(service.close)
 
     app = FastAPI(

@@ -62,6 +62,7 @@ class ServerConfig:
     max_connections: int = 256  # open connections (uvicorn's limit_concurrency: a plain-text 503 beyond it)
     shutdown_grace_s: float = 10.0  # on SIGTERM: time admitted calls get to finish; the rest get 503 shutting_down
     verify_checkpoints: bool = False  # check weight files against the hash manifest written at save time
+    heap_trim_s: float = 2.0  # every so often while plan calls end, free heap pages go back to the OS (0: never)
 
     def validate(self) -> None:
         limits = {
@@ -90,6 +91,8 @@ class ServerConfig:
                 raise ValueError(f"{name} must be a number of seconds > 0, got {value}")
         if not 0 <= self.shutdown_grace_s < float("inf"):
             raise ValueError(f"shutdown_grace_s must be a number of seconds >= 0, got {self.shutdown_grace_s}")
+        if not 0 <= self.heap_trim_s < float("inf"):
+            raise ValueError(f"heap_trim_s must be a number of seconds >= 0 (0: never), got {self.heap_trim_s}")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"port must be in [0, 65535], got {self.port}")
         if self.api_key is not None:

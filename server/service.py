@@ -23,6 +23,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Awaitable, Callable, Optional, TypeVar
 
+import anyio
+
 from apivot_client.models import CheckpointIdentity, PlannerInfo, PlanRequest, PlanResponse, Timing
 from planner.interface import Cancelled, DeadlineExceeded, Planner, PlanRequestError, PlanResult, check_deadline
 from planner.manifest import Manifest, verify_hashes
@@ -31,6 +33,7 @@ from planner.registry import load_planner
 from .config import CheckpointSpec, ServerConfig
 from .errors import ApiError
 from .images import ImageLimits, decode_image
+from .memory import release_free_heap
 from .metrics import ServiceMetrics
 
 log = logging.getLogger("apivot.server")
@@ -122,6 +125,7 @@ class PlannerService:
         self._decode_pool = ThreadPoolExecutor(max_workers=config.decode_workers, thread_name_prefix="image-decode")
         self.draining = False
         self._cut_off = asyncio.Event()  # set when the drain's grace period is over
+        self._calls_since_trim = 0  # plan calls ended since the heap was last trimmed
 
     # -- loading -------------------------------------------------------------------------------------------------
 
@@ -247,6 +251,7 @@ class PlannerService:
         finally:
             for watcher in watchers:
                 watcher.cancel()
+            self._calls_since_trim += 1
         result = done.result
         total_s = time.perf_counter() - arrival
         queue_s = done.started - decoded
@@ -273,6 +278,15 @@ class PlannerService:
         )
         self.metrics.observe_plan(worker.planner.name, result.usage, total_s, queue_s)
         return response
+
+    async def trim_heap(self, every_s: float) -> None:
+        """Every ``every_s`` seconds in which plan calls ended, hand the heap's free pages back to the OS (in a
+        thread: a trim walks every arena). Runs for the server's life (server.memory says why)."""
+        while True:
+            await asyncio.sleep(every_s)
+            if self._calls_since_trim:
+                self._calls_since_trim = 0
+                await anyio.to_thread.run_sync(release_free_heap)
 
     def _decode(self, data: str, field: str) -> asyncio.Future:
         """Decode one of the request's images in the bounded pool."""
