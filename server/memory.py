@@ -2,9 +2,10 @@
 
 Under mixed traffic the server's resident memory climbs without a leak: glibc keeps what large, short-lived buffers
 freed (a decoded 4096x4096 image, a request body, a prefill's activations) inside its per-thread arenas, and the
-image-decode pool, the planner threads and the event loop each have one (bench/soak.py: +14 % over the post-warm-up
-level in 10 minutes, +9.5 % with MALLOC_ARENA_MAX=2). ``malloc_trim(0)`` returns those pages (every arena since
-glibc 2.8); elsewhere (musl, macOS) there is nothing to call and nothing happens.
+image-decode pool, the planner threads and the event loop each have one. ``malloc_trim(0)`` returns those pages
+(every arena since glibc 2.8); elsewhere (musl, macOS) there is nothing to call and nothing happens. Measured with
+``python bench/soak.py --minutes 4`` beside ``--heap-trim-s 0``, run side by side: resident memory at the end over its
+post-warm-up level 1.107 trimmed against 1.162 untrimmed. What still grows is not free heap.
 """
 
 from __future__ import annotations
