@@ -6,12 +6,13 @@ loading the result (manifest -> base -> adapter) and answering POST /plan with a
 It computes in float32: on a CPU without bf16 matrix units (AVX2 only, like the CI machine) bf16 matmuls at these
 widths run 4-300x slower than float32 depending on the operands' layout (one thread here: `a @ b`, 512x4096 by
 4096x4096, 72 s against 0.26 s; its backward 4.7 s against 0.54 s; `F.linear` 256x4096 by 4096x4096, 0.98 s against
-0.14 s), which took this test past CI's time limit. The bf16 paths are tested at tiny width (test_server_devices, test_compile_check,
-test_training's bf16 step).
+0.14 s), which took this test past CI's time limit. The bf16 paths are tested at tiny width (test_server_devices,
+test_compile_check, and test_training_run's bf16 step of each stage).
 
 What the tiny widths cannot show shows here: the 151,936 vocabulary rows and the visual-thought tokens in its
-unused rows 151,669..151,671, the untied head, bf16 shards upcast on load, M-RoPE sections [24, 20, 20], DeepStack's indexes, and
-4096-wide latents. About 3.7 GB of weights on disk, 7.4 GB in float32; the test process and the server hold them one after the other.
+unused rows 151,669..151,671, the untied head, bf16 shards upcast on load, M-RoPE sections [24, 20, 20], DeepStack's
+indexes, and 4096-wide latents. About 3.7 GB of weights on disk, 7.4 GB in float32; the test process and the server
+hold them one after the other.
 """
 
 from __future__ import annotations

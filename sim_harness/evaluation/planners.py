@@ -262,19 +262,15 @@ class ExpertEpisodePlanner(EpisodePlanner):
 # Any /plan endpoint, through the client
 
 
-def oracle_images(env: "KitchenEnv") -> list:
-    """Mode oracle's privileged input: the scene after each subgoal of the expert's plan from the current state
-    (as training's future images: the reference plan with widened places, one image per open or pick-place), RGB
-    arrays; the env is left as it was. Empty when the expert has no plan from here (the planner then generates)."""
-    return OracleFutures.plan_from(env).images()
-
-
 @dataclass
 class OracleFutures:
-    """The expert's widened plan from some state and the scene after each of its subgoals, rendered once.
+    """Mode oracle's privileged input: the expert's plan from some state (as training's future images: the plan
+    with widened places) and the scene after each of its subgoals (one RGB array per open or pick-place), rendered
+    once in a snapshot that leaves the env as it was; no images when the expert has no plan from there (the
+    planner then generates its thoughts).
 
     Widening the plan's places searches for comfortable spots by trying placements (4 to 9 s an episode state
-    here, against milliseconds for the model's call), so the closed loop keeps one and walks it: when the action
+    here, against about a second for the tiny model's call), so the closed loop keeps one and walks it: when the action
     executed is the plan's next action and succeeds, the state is the one the rollout passed through, and what
     is left of the plan is still the expert's plan from there. Any other outcome drops it; the next call plans
     again from the state as it is."""
