@@ -71,10 +71,12 @@ def test_pick_place_pairs_are_grouped_by_object_even_when_two_arms_interleave():
         Action(op="place", object="bowl_1", target="minifridge_1", point=(550, 400)),
     ]
     assert pair_subgoal_actions(plan) == [(0,), (2, 3), (1, 4)]
-    with pytest.raises(ValueError, match="never picked"):
+    with pytest.raises(ValueError, match="^action 2 places bowl_2, which was never picked$"):
         pair_subgoal_actions(plan[:1] + plan[3:4])
-    with pytest.raises(ValueError, match="ends holding"):
-        pair_subgoal_actions(plan[:2])
+    with pytest.raises(ValueError, match="^the plan ends holding bowl_1, bowl_2$"):
+        pair_subgoal_actions(plan[:3])
+    with pytest.raises(ValueError, match="^action 3 picks bowl_1, which is already held$"):
+        pair_subgoal_actions(plan[:2] + plan[1:2])
     # From mid-episode, with bowl_1 already in hand: its place is a subgoal of its own.
     assert pair_subgoal_actions(plan[2:], held_at_start=["bowl_1"]) == [(0, 1), (2,)]
     with pytest.raises(ValueError, match="ends holding"):

@@ -3,6 +3,7 @@ freed, fragmented so that glibc cannot give it back by itself, goes back with re
 
 from __future__ import annotations
 
+import platform
 import threading
 
 import psutil
@@ -11,9 +12,8 @@ import pytest
 from server.memory import release_free_heap
 
 
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="malloc_trim is glibc's")
 def test_freed_fragmented_heap_goes_back_to_the_os():
-    if release_free_heap() is None:
-        pytest.skip("no glibc malloc_trim here")
     process = psutil.Process()
     seen: dict[str, float] = {}
 
