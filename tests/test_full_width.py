@@ -47,6 +47,7 @@ from test_server_common import GOAL, OBJECTS, ROOT, png_bytes
 from test_training_common import training_data  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.slow
+DTYPE = "float32"  # what the training step and the server compute in (the module docstring says why not bf16)
 VT_IDS = [151669, 151670, 151671]  # <|vt_start|>, <|vt_pad|>, <|vt_end|>: the first rows the tokenizer leaves unused
 
 
@@ -61,7 +62,7 @@ def trained(full_width, training_data, tmp_path_factory) -> Path:  # noqa: F811
     """One LoRA step of each of the seed's three stages, float32 over the bf16 shards, batch 1."""
     out = tmp_path_factory.mktemp("full-width-run") / "apivot-8b-cut"
     config = TrainConfig(
-        name="apivot-8b-cut", base_model=str(full_width), out=str(out), device="cpu", dtype="float32",
+        name="apivot-8b-cut", base_model=str(full_width), out=str(out), device="cpu", dtype=DTYPE,
         torch_threads=2, save_every=10, optim={"lr": 1e-4, "batch_size": 1, "grad_accum": 1, "max_steps": 1},
         stages=[StageConfig(name="comprehension", data=str(training_data["always"]), inject_targets=True),
                 StageConfig(name="generation", data=str(training_data["always"]), lambda_vis=5.0),
@@ -118,7 +119,7 @@ def _prefer_visual_thoughts(run: Path) -> int:
     """A random model never writes <|vt_start|> itself. Point the adapter's trained lm_head row of <|vt_start|> at
     twice the row of the model's first greedy token: its logit is then twice that token's, so the plan starts with
     a visual thought. Returns that token."""
-    planner = load_planner(run, device="cpu", dtype="float32")  # what the server loads: base + merged adapter
+    planner = load_planner(run, device="cpu", dtype=DTYPE)  # what the server loads: base + merged adapter
     request = PlanRequest(goal=GOAL, image="-", objects=OBJECTS)
     image = Image.open(io.BytesIO(png_bytes())).convert("RGB")
     batch = planner.decoder.encode_prompt(image, planner.prompt(request))
@@ -138,7 +139,7 @@ def test_the_trained_checkpoint_plans_with_a_visual_thought_over_http(trained, t
     _prefer_visual_thoughts(trained)
     port, log = free_port(), tmp_path / "server.log"
     with log.open("w") as sink, subprocess.Popen(
-        [sys.executable, "-m", "server", "--checkpoint", str(trained), "--device", "cpu", "--dtype", "float32",
+        [sys.executable, "-m", "server", "--checkpoint", str(trained), "--device", "cpu", "--dtype", DTYPE,
          "--port", str(port), "--torch-threads", "2"], cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT) as process:
         url = f"http://127.0.0.1:{port}"
         try:
