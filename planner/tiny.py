@@ -44,9 +44,15 @@ UNTRAINED_NOTE = (
     "It exercises the whole pipeline; its output is arbitrary text, not a plan."
 )
 
-# Qwen2's pre-tokenizer split: words with a leading non-letter, single digits, punctuation runs, newlines, spaces.
-QWEN_SPLIT_PATTERN = (
-    r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
+# Qwen2's pre-tokenizer split (words with a leading non-letter, single digits, punctuation runs, newlines, spaces)
+# with one change: an object name (`bowl_2`, `<category>_<instance_id>`) is one piece, never joined to the character
+# before it. Under Qwen's split the same object is ` bowl` `_` `2` in the object list and `(bowl` `_` `2` in an
+# action, so naming the held object means matching two different tokens and then a lone digit several tokens on;
+# here it is one token (BPE merges each frequent name whole) wherever it appears, which a 4-layer model can copy.
+# Other words keep Qwen's split (atomic `(?>...)`, so a name's letters are never cut short to fit the word rule).
+TINY_SPLIT_PATTERN = (
+    r"\p{L}+(?:_\p{N}+)+|(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?(?>\p{L}+)(?!_\p{N})|\p{N}"
+    r"| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"
 )
 # Qwen's control tokens the planner touches (special), then its think tags (added but not special, as in Qwen3).
 QWEN_SPECIAL_TOKENS = (
@@ -128,7 +134,7 @@ def train_tokenizer(
     bpe.normalizer = normalizers.NFC()
     bpe.pre_tokenizer = pre_tokenizers.Sequence(
         [
-            pre_tokenizers.Split(Regex(QWEN_SPLIT_PATTERN), behavior="isolated"),
+            pre_tokenizers.Split(Regex(TINY_SPLIT_PATTERN), behavior="isolated"),
             pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False),
         ]
     )

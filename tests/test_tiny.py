@@ -102,6 +102,20 @@ def test_tokenizer_has_qwen_and_visual_thought_tokens_as_single_ids():
     assert VT_START not in without.get_vocab()
 
 
+def test_an_object_name_is_one_token_wherever_it_appears():
+    """The held object's name in a fact, the object list and an action is the same single token, so copying it is
+    one lookup; under Qwen's own split it is ` bowl` `_` `2` in the list and `(bowl` `_` `2` in the action."""
+    tokenizer = train_tokenizer(default_corpus(40), 1200)
+    name = "braiser_2"
+    (name_id,) = tokenizer(name, add_special_tokens=False)["input_ids"]
+    for text in (f"- {name} is held", f"{name}: [802, 849]", f"pick({name})", f"place({name}, shelf_2, 512, 430)"):
+        ids = tokenizer(text, add_special_tokens=False)["input_ids"]
+        assert name_id in ids, (text, tokenizer.convert_ids_to_tokens(ids))
+        assert tokenizer.decode(ids) == text
+    # a word that only starts like a name keeps Qwen's split (its leading space joins it; digits stay single)
+    assert tokenizer.convert_ids_to_tokens(tokenizer(" braiser 12", add_special_tokens=False)["input_ids"])[-2:] == ["1", "2"]
+
+
 def test_tokenizer_trains_on_any_corpus():
     corpus = ["pick(zucchini_7) then place(zucchini_7, braiser_2, 10, 20)"] * 50
     tokenizer = train_tokenizer(corpus, 400)
