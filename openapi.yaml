@@ -38,7 +38,8 @@ paths:
       tags:
       - ops
       summary: Ready
-      description: Every planner loaded and warmed; 503 until then.
+      description: 'Every planner loaded and warmed; 503 until then. `in_flight`:
+        each planner''s admitted calls.'
       operationId: ready_ready_get
       responses:
         '200':
@@ -1036,6 +1037,12 @@ components:
             type: string
           type: array
           title: Planners
+        in_flight:
+          additionalProperties:
+            type: integer
+          type: object
+          title: In Flight
+          default: {}
       type: object
       required:
       - ready

@@ -16,7 +16,7 @@ from fastapi.responses import Response
 from pydantic import BaseModel
 from starlette.types import Scope
 
-from apivot_client.models import SCHEMA_VERSION, PlannersResponse, PlanRequest, PlanResponse
+from apivot_client.models import SCHEMA_VERSION, PlannersResponse, PlanRequest, PlanResponse, ReadyResponse
 
 from .config import ServerConfig
 from .errors import error_responses, install_error_handlers, require_json
@@ -30,11 +30,6 @@ VERSIONED_PACKAGES = ("apivot", "apivot-client", "torch", "transformers", "peft"
 
 class HealthResponse(BaseModel):
     status: str = "ok"
-
-
-class ReadyResponse(BaseModel):
-    ready: bool
-    planners: list[str]
 
 
 class VersionResponse(BaseModel):
@@ -97,9 +92,10 @@ def create_app(config: Optional[ServerConfig] = None) -> FastAPI:
 
     @app.get("/ready", response_model=ReadyResponse, responses=error_responses(401, 503), tags=["ops"])
     async def ready() -> ReadyResponse:
-        """Every planner loaded and warmed; 503 until then."""
+        """Every planner loaded and warmed; 503 until then. `in_flight`: each planner's admitted calls."""
         service.require_ready()
-        return ReadyResponse(ready=True, planners=list(service.workers))
+        in_flight = {name: worker.admitted for name, worker in service.workers.items()}
+        return ReadyResponse(ready=True, planners=list(service.workers), in_flight=in_flight)
 
     @app.get("/planners", response_model=PlannersResponse, responses=error_responses(401, 503), tags=["plan"])
     async def planners() -> PlannersResponse:

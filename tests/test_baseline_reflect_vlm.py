@@ -55,7 +55,7 @@ def test_a_failing_proposal_is_reflected_on_with_its_failure(server):
     """Fast Downward proposes a plan whose place does not fit this fridge (it picks points at random); the rollout
     meets that failure and the second call carries it."""
     instance = tight_fridge()
-    planner = ReflectVlmPlanner.from_config(PlannerConfig(endpoint=server.url, planner="fast-downward",
+    planner = ReflectVlmPlanner.from_config(PlannerConfig(endpoints=(server.url,), planner="fast-downward",
                                                           options={"n": "5"}))
     assert planner.describe()["privileged"] and planner.label() == "Reflect-VLM (fast-downward)"
     with KitchenEnv(instance) as env:
@@ -83,15 +83,15 @@ def test_a_failing_proposal_is_reflected_on_with_its_failure(server):
 
 def test_bad_options_are_refused(server):
     with pytest.raises(PlannerConfigError, match="n >= 1"):
-        ReflectVlmPlanner.from_config(PlannerConfig(endpoint=server.url, options={"n": "0"}))
+        ReflectVlmPlanner.from_config(PlannerConfig(endpoints=(server.url,), options={"n": "0"}))
     with pytest.raises(PlannerConfigError, match="integers"):
-        ReflectVlmPlanner.from_config(PlannerConfig(endpoint=server.url, options={"rounds": "two"}))
+        ReflectVlmPlanner.from_config(PlannerConfig(endpoints=(server.url,), options={"rounds": "two"}))
 
 
 def test_eval_runs_it_by_name(server, tmp_path):
     out = tmp_path / "reflect"
     run_eval(EvalConfig(suite="containment/id", episodes=1, out=out, workers=1, progress=False,
-                        harness_planner="reflect_vlm", planner=PlannerConfig(endpoint=server.url)))
+                        harness_planner="reflect_vlm", planner=PlannerConfig(endpoints=(server.url,))))
     manifest = read_manifest(out)
     assert manifest.kind == "reflect_vlm" and manifest.planner_info["privileged"]
     assert all("[proposal]" in s.trace for s in read_steps(out) if s.response_id)

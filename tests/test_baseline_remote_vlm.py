@@ -36,7 +36,7 @@ def key_in_env(monkeypatch):
 
 def remote(server, model: str, **settings) -> RemoteVlmPlanner:
     options = {"api_key_env": KEY_ENV, **settings.pop("options", {})}
-    return RemoteVlmPlanner.from_config(PlannerConfig(endpoint=server.url + "/v1", planner=model, options=options,
+    return RemoteVlmPlanner.from_config(PlannerConfig(endpoints=(server.url + "/v1",), planner=model, options=options,
                                                       **settings))
 
 
@@ -101,7 +101,7 @@ def test_api_errors_are_failed_steps_and_bad_settings_are_named(server, key_in_e
 
 def test_eval_runs_it_by_name_and_keeps_the_key_out_of_the_run(server, key_in_env, tmp_path):
     out = tmp_path / "remote"
-    config = PlannerConfig(endpoint=server.url + "/v1", planner="fast-downward", options={"api_key_env": KEY_ENV})
+    config = PlannerConfig(endpoints=(server.url + "/v1",), planner="fast-downward", options={"api_key_env": KEY_ENV})
     run_eval(EvalConfig(suite="containment/id", episodes=1, out=out, workers=1, progress=False,
                         harness_planner="remote_vlm", planner=config))
     manifest = read_manifest(out)

@@ -41,9 +41,9 @@ def test_through_the_server_and_the_evaluator(text_checkpoint, tmp_path):
     out = tmp_path / "text"
     with serve(text_checkpoint) as server:
         run_eval(EvalConfig(suite="sorting/id", episodes=1, out=out, workers=1, progress=False,
-                            planner=PlannerConfig(endpoint=server.url, max_new_tokens=48),
+                            planner=PlannerConfig(endpoints=(server.url,), max_new_tokens=48),
                             limits=EpisodeLimits(max_steps=2)))
-    [info] = read_manifest(out).planner_info["planners"]["planners"]
+    [info] = read_manifest(out).planner_info["endpoints"][0]["planners"]["planners"]
     assert info["prompt_style"] == "text" and info["kind"] == "model"
     steps = read_steps(out)
     [episode] = read_episodes(out)

@@ -73,7 +73,7 @@ def test_over_a_real_endpoint_it_succeeds_where_the_endpoint_alone_fails(server)
     # Fast Downward alone fails this instance by geometry (test_baseline_fast_downward); as VLM-TAMP's subgoal
     # proposer it gives the right subgoals, and the refiner finds the places.
     instance = tight_fridge()
-    tamp = VlmTampPlanner.from_config(PlannerConfig(endpoint=server.url, planner="fast-downward"))
+    tamp = VlmTampPlanner.from_config(PlannerConfig(endpoints=(server.url,), planner="fast-downward"))
     assert tamp.label() == "VLM-TAMP (fast-downward)" and tamp.identity()["vlm"]["planner_kind"] == "fast_downward"
     with KitchenEnv(instance) as env:
         episode = Episode(index=0, episode_id="custom/0", suite="custom/hand_built", planner_seed=7, instance=instance,
@@ -91,7 +91,7 @@ def test_over_a_real_endpoint_it_succeeds_where_the_endpoint_alone_fails(server)
 def test_eval_runs_it_by_name(server, tmp_path):
     out = tmp_path / "tamp"
     summary = run_eval(EvalConfig(suite="containment/id", episodes=1, out=out, workers=1, progress=False,
-                                  harness_planner="vlm_tamp", planner=PlannerConfig(endpoint=server.url)))
+                                  harness_planner="vlm_tamp", planner=PlannerConfig(endpoints=(server.url,))))
     manifest = read_manifest(out)
     assert manifest.kind == "vlm_tamp" and manifest.label == "VLM-TAMP (fast-downward)"
     assert manifest.planner_info["privileged"] and manifest.planner_info["vlm"]["planner"] == "fast-downward"

@@ -57,15 +57,15 @@ def server():
 def random_run(server, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("runs") / "random"
     run_eval(EvalConfig(suite="containment/id", episodes=3, out=out, workers=2, progress=False,
-                        planner=PlannerConfig(endpoint=server.url)))
+                        planner=PlannerConfig(endpoints=(server.url,))))
     return out
 
 
 def test_eval_against_the_real_server_writes_the_run_folder(random_run):
     manifest = read_manifest(random_run)
     assert manifest.kind == "endpoint" and manifest.label == "random"
-    assert [p["name"] for p in manifest.planner_info["planners"]["planners"]] == ["random"]
-    assert "packages" in manifest.planner_info["version"] and len(manifest.git["commit"]) == 40
+    assert [p["name"] for p in manifest.planner_info["endpoints"][0]["planners"]["planners"]] == ["random"]
+    assert "packages" in manifest.planner_info["endpoints"][0]["version"] and len(manifest.git["commit"]) == 40
     assert manifest.config["suite"] == "containment/id" and manifest.config["planner_identity"]["hash"]
     assert_consistent(random_run, 3)
 
@@ -100,7 +100,7 @@ def test_eval_against_the_real_server_writes_the_run_folder(random_run):
 def test_episodes_do_not_depend_on_the_worker_count(server, random_run, tmp_path):
     out = tmp_path / "one-worker"
     run_eval(EvalConfig(suite="containment/id", episodes=2, out=out, workers=1, progress=False,
-                        planner=PlannerConfig(endpoint=server.url), limits=EpisodeLimits(max_steps=3)))
+                        planner=PlannerConfig(endpoints=(server.url,)), limits=EpisodeLimits(max_steps=3)))
     two_workers, one_worker = steps_by_episode(random_run), steps_by_episode(out)
     for index in (0, 1):
         expected = [(s.returned_actions, s.executed_action, s.result) for s in two_workers[index][:3]]
@@ -120,14 +120,14 @@ def test_a_server_that_goes_away_stops_the_run_with_a_clear_error_and_resume_fin
 
     started = time.monotonic()
     with pytest.raises(EvalError) as stopped:
-        run_eval(EvalConfig(**config, planner=replace(planner, endpoint=first.url)), on_episode=stop_after_first)
+        run_eval(EvalConfig(**config, planner=replace(planner, endpoints=(first.url,))), on_episode=stop_after_first)
     assert time.monotonic() - started < 60  # stopped after the endpoint timeout, not retrying without end
     message = str(stopped.value)
     assert "stopped at episode 1" in message and "--endpoint-timeout-s 1" in message and "--resume" in message
     assert [e.index for e in read_episodes(out)] == [0]  # the finished episode is kept; nothing half-logged
 
     with random_server() as second:  # a new server (a new port: the endpoint is not part of a run's identity)
-        summary = run_eval(EvalConfig(**config, resume=True, planner=replace(planner, endpoint=second.url)))
+        summary = run_eval(EvalConfig(**config, resume=True, planner=replace(planner, endpoints=(second.url,))))
     assert summary["complete"] and summary["server_errors"] == 0
     assert_consistent(out, 3)
 
@@ -194,7 +194,7 @@ def test_eval_of_a_tiny_qwen3_vl_planner_logs_its_token_usage(tiny_checkpoint, t
     with BackgroundServer(ServerConfig(checkpoints=[CheckpointSpec.parse(str(tiny_checkpoint))])) as srv:
         summary = run_eval(EvalConfig(
             suite="containment/id", episodes=1, out=out, workers=1, progress=False,
-            planner=PlannerConfig(endpoint=srv.url, mode="always", max_new_tokens=32, ready_timeout_s=120),
+            planner=PlannerConfig(endpoints=(srv.url,), mode="always", max_new_tokens=32, ready_timeout_s=120),
             limits=EpisodeLimits(max_steps=2),
         ))
     manifest = read_manifest(out)

@@ -63,7 +63,7 @@ def test_harness_mode_oracle_sends_the_experts_future_images(server, tmp_path):
     out = tmp_path / "oracle"
     run_eval(EvalConfig(
         suite="containment/id", episodes=1, out=out, workers=1, progress=False,
-        planner=PlannerConfig(endpoint=server.url, mode="oracle", max_new_tokens=32, ready_timeout_s=120),
+        planner=PlannerConfig(endpoints=(server.url,), mode="oracle", max_new_tokens=32, ready_timeout_s=120),
         limits=EpisodeLimits(max_steps=2),
     ))
     manifest = read_manifest(out)

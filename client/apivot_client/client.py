@@ -25,7 +25,7 @@ import httpx
 from pydantic import ValidationError
 
 from .errors import PlannerConnectionError, ServiceUnavailableError, error_class
-from .models import ErrorBody, PlannersResponse, PlanRequest, PlanResponse, SceneObject
+from .models import ErrorBody, PlannersResponse, PlanRequest, PlanResponse, ReadyResponse, SceneObject
 
 API_KEY_ENV = "APIVOT_API_KEY"
 DEFAULT_TIMEOUT_S = 150.0  # above the server's default request timeout (120 s), so its 504 arrives first
@@ -176,6 +176,10 @@ class PlannerClient(_ClientBase):
     def version(self) -> dict:
         return self._send("GET", "/version").json()
 
+    def readiness(self) -> ReadyResponse:
+        """/ready's answer: the hosted planners and their calls in flight (ServiceUnavailableError while loading)."""
+        return ReadyResponse.model_validate_json(self._send("GET", "/ready").content)
+
     def ready(self) -> bool:
         """True once every planner is loaded and warmed (a single check, no retries)."""
         try:
@@ -246,6 +250,9 @@ class AsyncPlannerClient(_ClientBase):
 
     async def version(self) -> dict:
         return (await self._send("GET", "/version")).json()
+
+    async def readiness(self) -> ReadyResponse:
+        return ReadyResponse.model_validate_json((await self._send("GET", "/ready")).content)
 
     async def ready(self) -> bool:
         try:

@@ -214,6 +214,14 @@ class PlannersResponse(_Response):
     default: str
 
 
+class ReadyResponse(_Response):
+    ready: bool
+    planners: list[str]
+    # Calls admitted per planner (queued or running): what a load balancer, or the harness over several endpoints,
+    # routes by. Empty from a server that predates it.
+    in_flight: dict[str, int] = {}
+
+
 class ErrorDetail(_Response):
     code: str
     message: str

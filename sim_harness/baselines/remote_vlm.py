@@ -85,6 +85,8 @@ class RemoteVlmPlanner(EpisodePlanner):
 
         if not config.endpoint or not config.planner:
             raise PlannerConfigError("remote_vlm needs --endpoint (the API's base URL) and --planner (the model name)")
+        if len(config.endpoints) > 1:
+            raise PlannerConfigError("remote_vlm takes one --endpoint (a hosted API balances its own load)")
         settings = _options(config)
         api_key = config.api_key or os.environ.get(settings["api_key_env"])
         if not api_key:

@@ -80,7 +80,9 @@ ProgressOpt = Annotated[bool, typer.Option(help="Show the live progress bar.")]
 def eval_command(
     suite: SuiteOpt,
     out: OutOpt,
-    endpoint: Annotated[Optional[str], typer.Option(help="Base URL of a /plan server: http://127.0.0.1:8000")] = None,
+    endpoint: Annotated[List[str], typer.Option(
+        help="Base URL of a /plan server: http://127.0.0.1:8000; repeat it for several servers hosting the same "
+             "checkpoint (each call goes to the least loaded one that answers).")] = [],
     planner: Annotated[Optional[str], typer.Option(help="Hosted planner name; default: the server's.")] = None,
     api_key: Annotated[Optional[str], typer.Option(envvar="APIVOT_API_KEY", help="Bearer key of the server.")] = None,
     mode: Annotated[str, typer.Option(help="Visual-thought mode: adaptive | always | never | oracle (privileged: each call "
@@ -117,7 +119,7 @@ def eval_command(
         suite=suite, episodes=episodes, out=out, seed=seed, workers=workers, resume=resume,
         harness_planner=harness_planner, label=label, progress=progress,
         planner=PlannerConfig(
-            endpoint=endpoint, planner=planner, api_key=api_key, mode=mode, max_new_tokens=max_new_tokens,
+            endpoints=tuple(endpoint), planner=planner, api_key=api_key, mode=mode, max_new_tokens=max_new_tokens,
             temperature=temperature, request_timeout_s=request_timeout_s, endpoint_timeout_s=endpoint_timeout_s,
             ready_timeout_s=ready_timeout_s, options=_parse_options(option),
         ),

@@ -68,7 +68,7 @@ class Outage:
 class PlannerConfig:
     """Every setting a harness-side planner may need; picklable, so each worker process builds its own planner."""
 
-    endpoint: Optional[str] = None
+    endpoints: tuple[str, ...] = ()  # base URLs of servers hosting the same planner (--endpoint, repeatable)
     planner: Optional[str] = None  # the hosted planner's name on the endpoint; None: the server's default
     api_key: Optional[str] = None
     mode: str = "adaptive"  # visual-thought mode: adaptive | always | never | oracle (privileged: future images)
@@ -79,6 +79,11 @@ class PlannerConfig:
     backoff_s: float = 0.5
     ready_timeout_s: float = 60.0  # how long to wait for a server that is still loading
     options: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def endpoint(self) -> Optional[str]:
+        """The one endpoint of a planner that takes one (the first given)."""
+        return self.endpoints[0] if self.endpoints else None
 
 
 @dataclass
@@ -328,30 +333,19 @@ class EndpointPlanner(EpisodePlanner):
     SEED_INDEPENDENT_KINDS = frozenset({"model"})  # kinds whose answer at temperature 0 ignores the seed
 
     def __init__(self, config: PlannerConfig) -> None:
-        from apivot_client import PlannerClient, PlannerError
+        from .endpoints import EndpointPool
 
-        if not config.endpoint:
+        if not config.endpoints:
             raise PlannerConfigError("the endpoint planner needs --endpoint URL")
         self.config = config
-        # The client's own 503 retries are off: retries happen here, where they are counted and logged.
-        self._client = PlannerClient(
-            config.endpoint, api_key=config.api_key, timeout=config.request_timeout_s, max_retries=0
+        self._pool = EndpointPool.connect(
+            config.endpoints, planner=config.planner, api_key=config.api_key,
+            request_timeout_s=config.request_timeout_s, ready_timeout_s=config.ready_timeout_s,
+            backoff_s=config.backoff_s,
         )
-        try:
-            self._client.wait_ready(timeout=config.ready_timeout_s)
-            self._planners = self._client.planners()
-            self._version = self._client.version()
-        except PlannerError as exc:
-            self._client.close()
-            raise PlannerConfigError(f"{config.endpoint} is not a usable planner server: {exc}") from exc
-        names = [p.name for p in self._planners.planners]
-        name = config.planner or self._planners.default
-        if name not in names:
-            self._client.close()
-            raise PlannerConfigError(f"{config.endpoint} hosts no planner {name!r}; it hosts: {', '.join(names)}")
-        self.info = next(p for p in self._planners.planners if p.name == name)
+        self.info = next(p for p in self._pool.first.planners.planners if p.name == self._pool.planner)
         self.fresh_seed = not (config.temperature == 0 and self.info.kind in self.SEED_INDEPENDENT_KINDS)
-        self._outage = Outage(config.endpoint, config.endpoint_timeout_s, config.backoff_s)
+        self._outage = Outage(" and ".join(config.endpoints), config.endpoint_timeout_s, config.backoff_s)
         self._prepared: Optional[tuple[str, int, Any]] = None  # (episode id, step, request) built by request_key
         self._oracle: Optional[OracleFutures] = None  # mode oracle: the expert's futures from the current state
 
@@ -361,10 +355,8 @@ class EndpointPlanner(EpisodePlanner):
 
     def describe(self) -> dict[str, Any]:
         described = {
-            "endpoint": self.config.endpoint,
+            "endpoints": self._pool.describe(),  # each server's /planners and /version
             "planner": self.info.name,
-            "planners": self._planners.model_dump(mode="json"),
-            "version": self._version,
             "fresh_seed_per_call": self.fresh_seed,
         }
         if self.config.mode == "oracle":
@@ -438,17 +430,27 @@ class EndpointPlanner(EpisodePlanner):
             error = f"observation is not a valid request: {exc}"
             return PlannerReply(response=None, request_id=request_id, error=error)
         server_errors = 0
+        last_error: BaseException = PlannerConnectionError("no endpoint answers /ready")
         while True:
+            member = self._pool.pick()
+            if member is None:  # every endpoint is failing: wait (the run stops past the endpoint timeout)
+                delay = self._outage.failed(last_error, getattr(last_error, "retry_after", None))
+                time.sleep(min(delay, self._pool.next_retry_in()))
+                continue
             try:
-                response = self._client.send(request)
-                self._outage.answered()
-                return PlannerReply(response=response, request_id=request_id, server_errors=server_errors)
-            except ClientError as exc:
+                response = member.client.send(request)
+            except ClientError as exc:  # an answer: this call's failure, not the endpoint's
+                self._pool.answered(member)
                 self._outage.answered()
                 return PlannerReply(response=None, request_id=request_id, error=str(exc), server_errors=server_errors)
             except (ServerError, PlannerConnectionError) as exc:
-                time.sleep(self._outage.failed(exc, getattr(exc, "retry_after", None)))
+                self._pool.failed(member, exc, getattr(exc, "retry_after", None))
+                last_error = exc
                 server_errors += 1
+                continue
+            self._pool.answered(member)
+            self._outage.answered()
+            return PlannerReply(response=response, request_id=request_id, server_errors=server_errors)
 
     def close(self) -> None:
-        self._client.close()
+        self._pool.close()

@@ -97,7 +97,7 @@ def _manifest(config: EvalConfig, planner: EpisodePlanner) -> Manifest:
             "workers": config.workers,
             "harness_planner": config.harness_planner,
             "planner_identity": planner.identity(),
-            "endpoint": config.planner.endpoint,
+            "endpoints": list(config.planner.endpoints),
             "planner": config.planner.planner,
             "mode": config.planner.mode,
             "max_new_tokens": config.planner.max_new_tokens,

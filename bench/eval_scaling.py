@@ -1,0 +1,114 @@
+"""Closed-loop episodes per minute over one /plan server against two, the same run and the same harness workers.
+
+    python bench/eval_scaling.py [--episodes 30] [--workers 4] [--checkpoint checkpoints/apivot-tiny]
+
+Starts two servers on loopback (one torch thread each), runs the same `--episodes`-episode containment/id
+evaluation first against one of them and then against both (`--endpoint` twice), and checks that the two runs
+executed the same actions. The last line is one JSON object: `episodes_per_min_1_endpoint`,
+`episodes_per_min_2_endpoints`, `endpoints_2_vs_1`, `identical_episodes`. On a machine with fewer cores than two
+servers plus the workers need, the ratio measures the cores, not the routing: say how many there were.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sim_harness.evaluation.loop import EpisodeLimits  # noqa: E402
+from sim_harness.evaluation.planners import PlannerConfig  # noqa: E402
+from sim_harness.evaluation.runlog import read_steps  # noqa: E402
+from sim_harness.evaluation.runner import EvalConfig, run_eval  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(checkpoint: Path) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "server", "--checkpoint", str(checkpoint), "--host", "127.0.0.1", "--port", str(port),
+         "--torch-threads", "1", "--log-level", "warning"],
+        cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        text=True,
+    )
+    return process, f"http://127.0.0.1:{port}"
+
+
+def wait_ready(process: subprocess.Popen, url: str, timeout_s: float = 180.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if httpx.get(url + "/ready").status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if process.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit(f"the server at {url} did not start: {process.stderr.read() if process.stderr else ''}")
+        time.sleep(0.2)
+
+
+def timed_run(endpoints: tuple[str, ...], out: Path, args: argparse.Namespace) -> float:
+    config = EvalConfig(
+        suite=args.suite, episodes=args.episodes, out=out, workers=args.workers, progress=False,
+        planner=PlannerConfig(endpoints=endpoints, max_new_tokens=args.max_new_tokens),
+        limits=EpisodeLimits(max_steps=args.max_steps),
+    )
+    started = time.perf_counter()
+    run_eval(config)
+    return time.perf_counter() - started
+
+
+def executed(run: Path) -> list:
+    return sorted((s.episode, s.step, s.executed_action, s.result) for s in read_steps(run))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "apivot-tiny")
+    parser.add_argument("--suite", default="containment/id")
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--workers", type=int, default=4, help="Harness worker processes (both runs).")
+    parser.add_argument("--max-steps", type=int, default=4, help="Planner calls per episode at most.")
+    parser.add_argument("--max-new-tokens", type=int, default=256)
+    args = parser.parse_args()
+
+    servers = [start_server(args.checkpoint) for _ in range(2)]
+    try:
+        for process, url in servers:
+            wait_ready(process, url)
+        urls = tuple(url for _, url in servers)
+        with tempfile.TemporaryDirectory() as tmp:
+            one_s = timed_run(urls[:1], Path(tmp) / "one", args)
+            two_s = timed_run(urls, Path(tmp) / "two", args)
+            identical = executed(Path(tmp) / "one") == executed(Path(tmp) / "two")
+    finally:
+        for process, _ in servers:
+            process.terminate()
+            process.wait(timeout=30)
+    one, two = args.episodes / one_s * 60, args.episodes / two_s * 60
+    print(f"1 endpoint: {one:.2f} episodes/min; 2 endpoints: {two:.2f} ({two / one:.2f}x); "
+          f"same episodes: {identical}; {os.cpu_count()} cores")
+    print(json.dumps({
+        "episodes": args.episodes, "workers": args.workers, "cpu_count": os.cpu_count(),
+        "episodes_per_min_1_endpoint": round(one, 3), "episodes_per_min_2_endpoints": round(two, 3),
+        "endpoints_2_vs_1": round(two / one, 3), "identical_episodes": identical,
+    }))
+
+
+if __name__ == "__main__":
+    main()
