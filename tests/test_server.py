@@ -22,7 +22,8 @@ def url():
 
 def test_ops_routes(url):
     assert httpx.get(url + "/health").json() == {"status": "ok"}
-    assert httpx.get(url + "/ready").json() == {"ready": True, "planners": ["random", "floor"]}
+    assert httpx.get(url + "/ready").json() == {"ready": True, "planners": ["random", "floor"],
+                                                 "in_flight": {"random": 0, "floor": 0}}
     planners = PlannersResponse.model_validate(httpx.get(url + "/planners").json())
     assert planners.default == "random"
     assert [(p.name, p.kind, p.checkpoint) for p in planners.planners] == [
