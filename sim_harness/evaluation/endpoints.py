@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Optional, Sequence
 
 
@@ -29,11 +29,6 @@ class Member:
     version: dict
     retry_at: float = 0.0  # monotonic time before which the endpoint is out of the rotation
     failures: int = 0  # consecutive failures, for its back-off
-    calls: int = field(default=0)  # calls it answered, for the manifest and tests
-
-    @property
-    def up(self) -> bool:
-        return self.failures == 0
 
 
 class EndpointPool:
@@ -123,7 +118,6 @@ class EndpointPool:
 
     def answered(self, member: Member) -> None:
         member.failures, member.retry_at = 0, 0.0
-        member.calls += 1
 
     def next_retry_in(self) -> float:
         """Seconds until the first endpoint's back-off ends (when every endpoint is out)."""
