@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import httpx
@@ -105,3 +106,24 @@ def test_an_endpoint_lost_mid_run_leaves_the_rotation_and_the_run_finishes_on_th
     assert stopped.is_set() and summary["complete"] and summary["episodes"] == 3
     run_eval(EvalConfig(**config, out=tmp_path / "one", planner=PlannerConfig(endpoints=(survivor.url,))))
     assert executed(tmp_path / "lost") == executed(tmp_path / "one")
+
+
+def test_a_failing_endpoint_backs_off_doubling_honours_retry_after_and_rejoins_on_an_answer(two_servers):
+    first, _ = two_servers
+    pool = EndpointPool.connect([first.url], planner=None, api_key=None, request_timeout_s=10, ready_timeout_s=10,
+                                backoff_s=0.5)
+    member, error = pool.first, RuntimeError("refused")
+    try:
+        for k, expected in enumerate((0.5, 1.0, 2.0)):  # backoff_s * 2**failures
+            pool.failed(member, error)
+            assert expected - 0.1 < member.retry_at - time.monotonic() <= expected, k
+            assert pool.pick() is None and expected - 0.1 < pool.next_retry_in() <= expected
+        pool.failed(member, error, retry_after=7.0)  # the server's Retry-After wins over the 4 s back-off
+        assert 6.9 < pool.next_retry_in() <= 7.0
+        for _ in range(8):
+            pool.failed(member, error)
+        assert 29.9 < pool.next_retry_in() <= 30.0  # never longer than 30 s
+        pool.answered(member)
+        assert member.failures == 0 and pool.next_retry_in() == 0.0 and pool.pick() is member
+    finally:
+        pool.close()
