@@ -13,10 +13,13 @@ with the same back-off and endpoint timeout as a single endpoint (``Outage``).
 
 from __future__ import annotations
 
+import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Optional, Sequence
+
+from .planners import Outage, PlannerConfigError
 
 
 @dataclass
@@ -27,18 +30,27 @@ class Member:
     client: Any  # apivot_client.PlannerClient
     planners: Any  # PlannersResponse
     version: dict
+    backoff_s: float = 0.5
     retry_at: float = 0.0  # monotonic time before which the endpoint is out of the rotation
-    failures: int = 0  # consecutive failures, for its back-off
+    # Its back-off: the same rule as a single endpoint's (doubling, Retry-After, 30 s cap); never a stop of its own,
+    # the planner's Outage stops the run once every endpoint is out.
+    outage: Outage = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.outage = Outage(self.url, math.inf, self.backoff_s)
+
+    @property
+    def failures(self) -> int:
+        return self.outage.failures
 
 
 class EndpointPool:
     """The endpoints of one run. ``pick`` chooses where the next call goes; ``failed`` / ``answered`` report how
     it went."""
 
-    def __init__(self, members: Sequence[Member], planner: str, backoff_s: float):
+    def __init__(self, members: Sequence[Member], planner: str):
         self.members = list(members)
         self.planner = planner
-        self.backoff_s = backoff_s
         self._turn = os.getpid()  # workers of one run start their round-robin at different endpoints
 
     @classmethod
@@ -47,8 +59,6 @@ class EndpointPool:
         """Wait for every endpoint, check they host ``planner`` (default: the first one's default) with one
         checkpoint hash, and return the pool; PlannerConfigError naming the endpoint that cannot be used."""
         from apivot_client import PlannerClient, PlannerError
-
-        from .planners import PlannerConfigError
 
         if len(set(urls)) != len(urls):
             raise PlannerConfigError(f"--endpoint names the same server twice: {', '.join(urls)}")
@@ -59,7 +69,7 @@ class EndpointPool:
                 client = PlannerClient(url, api_key=api_key, timeout=request_timeout_s, max_retries=0)
                 try:
                     client.wait_ready(timeout=ready_timeout_s)
-                    members.append(Member(url, client, client.planners(), client.version()))
+                    members.append(Member(url, client, client.planners(), client.version(), backoff_s))
                 except PlannerError as exc:
                     client.close()
                     raise PlannerConfigError(f"{url} is not a usable planner server: {exc}") from exc
@@ -78,7 +88,7 @@ class EndpointPool:
             for member in members:
                 member.client.close()
             raise
-        return cls(members, name, backoff_s)
+        return cls(members, name)
 
     @property
     def first(self) -> Member:
@@ -112,12 +122,11 @@ class EndpointPool:
 
     def failed(self, member: Member, exc: BaseException, retry_after: Optional[float] = None) -> None:
         """Take the endpoint out of the rotation for its back-off (at least the server's Retry-After)."""
-        delay = max(self.backoff_s * 2**member.failures, retry_after or 0.0)
-        member.failures += 1
-        member.retry_at = time.monotonic() + min(delay, 30.0)
+        member.retry_at = time.monotonic() + member.outage.failed(exc, retry_after)
 
     def answered(self, member: Member) -> None:
-        member.failures, member.retry_at = 0, 0.0
+        member.outage.answered()
+        member.retry_at = 0.0
 
     def next_retry_in(self) -> float:
         """Seconds until the first endpoint's back-off ends (when every endpoint is out)."""
