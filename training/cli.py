@@ -6,6 +6,7 @@
     python -m training targets --config configs/qwen3-vl-8b.toml                    (encode Z_gt only)
     python -m training evaluate --checkpoint checkpoints/apivot-tiny --data data/dev/containment --limit 200
     python -m training probe --checkpoint checkpoints/apivot-tiny --data data/dev/containment-always --limit 100
+    python -m training binding --checkpoint checkpoints/apivot-tiny --data data/dev/containment-id --limit 120
 
 Exit codes: 0 done (or stages left for a later --stage), 2 a config, dataset or base model that cannot be used,
 130 stopped by SIGINT/SIGTERM after saving (run the same command again to resume), 1 anything else.
@@ -188,6 +189,41 @@ def probe(
         planner = load_planner(checkpoint)
         report = run_probe(planner, examples, checkpoint=str(checkpoint), pool=pool, progress=progress)
     except (DataError, ManifestError, ModelLoadError, ValueError, RuntimeError) as exc:
+        _fail(str(exc))
+    typer.echo(report.to_json())
+
+
+@app.command()
+def binding(
+    checkpoint: Annotated[Path, typer.Option(help="A model checkpoint folder.")],
+    data: Annotated[List[Path], typer.Option(help="Dataset folder of mid-episode examples (repeatable).")],
+    limit: Annotated[Optional[int], typer.Option(help="Examples with an object held, spread evenly over the data.")] = None,
+    torch_threads: Annotated[Optional[int], typer.Option(help="CPU threads of torch.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Binding probe: teacher-forced, does the checkpoint name the held object among the scene's (one JSON object)."""
+    from .binding import binding as run_binding
+    from .binding import held_object
+    from .data import DataError
+    from .evaluate import load_dataset_examples, select
+
+    from planner.manifest import ManifestError
+    from planner.modeling import ModelLoadError
+    from planner.registry import load_planner
+
+    if limit is not None and limit < 1:
+        _fail(f"--limit must be >= 1, got {limit}")
+    if not _is_model(checkpoint):
+        _fail(f"{checkpoint}: not a model checkpoint (planner.json with kind 'model')")
+    if torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(torch_threads)
+    try:
+        held = [e for e in load_dataset_examples(data) if held_object(e.record.constraints) is not None]
+        planner = load_planner(checkpoint)
+        report = run_binding(planner, select(held, limit), checkpoint=str(checkpoint), progress=progress)
+    except (DataError, ManifestError, ModelLoadError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(report.to_json())
 
