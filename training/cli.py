@@ -138,12 +138,7 @@ def evaluate(
 
     if mode not in ("adaptive", "always", "never"):
         _fail(f"--mode must be adaptive, always or never, got {mode!r}")
-    if limit is not None and limit < 1:
-        _fail(f"--limit must be >= 1, got {limit}")
-    if torch_threads is not None:
-        import torch
-
-        torch.set_num_threads(torch_threads)
+    _checked_reader_options(checkpoint, limit, torch_threads, model_only=False)
     try:
         examples = select(load_dataset_examples(data), limit)
         kwargs = {"compile_decode": compile_decode} if _is_model(checkpoint) else {}
@@ -174,16 +169,9 @@ def probe(
     from planner.modeling import ModelLoadError
     from planner.registry import load_planner
 
-    if limit is not None and limit < 1:
-        _fail(f"--limit must be >= 1, got {limit}")
     if pool < 2:
         _fail(f"--pool must be >= 2, got {pool}")
-    if not _is_model(checkpoint):
-        _fail(f"{checkpoint}: not a model checkpoint (planner.json with kind 'model')")
-    if torch_threads is not None:
-        import torch
-
-        torch.set_num_threads(torch_threads)
+    _checked_reader_options(checkpoint, limit, torch_threads)
     try:
         examples = select(load_dataset_examples(data), limit)
         planner = load_planner(checkpoint)
@@ -211,14 +199,7 @@ def binding(
     from planner.modeling import ModelLoadError
     from planner.registry import load_planner
 
-    if limit is not None and limit < 1:
-        _fail(f"--limit must be >= 1, got {limit}")
-    if not _is_model(checkpoint):
-        _fail(f"{checkpoint}: not a model checkpoint (planner.json with kind 'model')")
-    if torch_threads is not None:
-        import torch
-
-        torch.set_num_threads(torch_threads)
+    _checked_reader_options(checkpoint, limit, torch_threads)
     try:
         held = [e for e in load_dataset_examples(data) if held_object(e.record.constraints) is not None]
         planner = load_planner(checkpoint)
@@ -226,6 +207,19 @@ def binding(
     except (DataError, ManifestError, ModelLoadError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(report.to_json())
+
+
+def _checked_reader_options(checkpoint: Path, limit: Optional[int], torch_threads: Optional[int], *,
+                            model_only: bool = True) -> None:
+    """The options the commands that read a checkpoint over examples share: exit 2 on a bad one, else apply them."""
+    if limit is not None and limit < 1:
+        _fail(f"--limit must be >= 1, got {limit}")
+    if model_only and not _is_model(checkpoint):
+        _fail(f"{checkpoint}: not a model checkpoint (planner.json with kind 'model')")
+    if torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(torch_threads)
 
 
 def _is_model(checkpoint: Path) -> bool:
