@@ -75,6 +75,8 @@ def field_path(loc: Sequence[Any]) -> Optional[str]:
 
 def validation_error(errors: Sequence[dict]) -> ApiError:
     """One 422 naming the first offending field, with every problem listed in the message."""
+    if not errors:
+        return ApiError(422, "invalid_request", "the request is not valid")
     first = errors[0]
     code = {"extra_forbidden": "unknown_field", "missing": "missing_field"}.get(first["type"], "invalid_request")
     lines = []
@@ -99,14 +101,10 @@ def require_json(request: Request) -> None:
 
 
 def _request_validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    # A body sent as anything but JSON never gets here: require_json answers it with a 415 first.
     errors = list(exc.errors())
-    first = errors[0] if errors else {"type": "", "loc": ()}
-    if first["type"] == "json_invalid":
-        return error_response(ApiError(400, "invalid_json", f"the request body is not valid JSON: {first['ctx']['error']}"))
-    if tuple(first["loc"]) == ("body",) and not _is_json(request.headers.get("content-type")):
-        return error_response(
-            ApiError(415, "unsupported_media_type", "send the request body as JSON with Content-Type: application/json")
-        )
+    if errors and errors[0]["type"] == "json_invalid":
+        return error_response(ApiError(400, "invalid_json", f"the request body is not valid JSON: {errors[0]['ctx']['error']}"))
     return error_response(validation_error(errors))
 
 

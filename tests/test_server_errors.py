@@ -371,3 +371,12 @@ def test_no_request_in_the_corpus_produced_a_500(url):
     metrics = httpx.get(url + "/metrics").text
     assert 'route="/plan",status="500"' not in metrics
     assert 'status="400"' in metrics and 'status="422"' in metrics
+
+
+def test_a_validation_failure_without_details_is_still_a_422_in_the_contracts_shape():
+    # pydantic never raises one with an empty list today; the handler must not index into it if it ever does.
+    from server.errors import validation_error
+
+    error = validation_error([])
+    assert (error.status_code, error.code, error.field) == (422, "invalid_request", None)
+    assert error.message == "the request is not valid"
