@@ -186,6 +186,31 @@ def test_text_after_the_answer_close_is_ignored():
     assert out.actions == [Action(op="pick", object="bowl_1")] and out.invalid_actions == []
 
 
+def test_a_model_that_repeats_its_tags_is_read_up_to_the_first_of_each():
+    # A looping model writes the whole trace twice: the first reasoning and the first answer are the output.
+    text = ("<think>Step 1: a</think><answer>\npick(bowl_1)\n</answer>"
+            "<think>Step 1: b</think><answer>\npick(bowl_2)\n</answer>")
+    out = parse_output(text, OBJECTS)
+    assert out.reasoning == "Step 1: a" and out.answer == "\npick(bowl_1)\n"
+    assert out.actions == [Action(op="pick", object="bowl_1")]
+
+
+def test_an_answer_with_two_closes_ends_at_the_first():
+    out = parse_output("<think></think><answer>\npick(bowl_1)\n</answer>\npick(bowl_2)\n</answer>", OBJECTS)
+    assert out.answer == "\npick(bowl_1)\n"
+
+
+def test_a_think_close_before_the_think_open_does_not_end_the_reasoning():
+    out = parse_output("x</think><think>Step 1: go.</think><answer>\npick(bowl_1)\n</answer>", OBJECTS)
+    assert out.reasoning == "Step 1: go." and [s.text for s in out.steps] == ["go."]
+
+
+def test_an_output_that_opens_with_the_think_close_has_empty_reasoning():
+    out = parse_output("</think><answer>\npick(bowl_1)\n</answer>", OBJECTS)
+    assert out.reasoning == "" and out.steps == []
+    assert out.actions == [Action(op="pick", object="bowl_1")]
+
+
 def test_visual_thoughts_are_counted_in_the_reasoning_only():
     vt = visual_thought_span(2)
     out = parse_output(f"<think>Step 1: a {vt} Step 2: b {vt}</think><answer>\n{vt}\n</answer>", OBJECTS)
