@@ -47,6 +47,8 @@ def url():
     server.app.add_api_route("/test/http-409", _raise(HTTPException(409, "conflict here")))
     server.app.add_api_route("/test/http-502", _raise(HTTPException(502, "bad gateway here", headers={"X-Up": "1"})))
     server.app.add_api_route("/test/http-400", _raise(HTTPException(400, "parse error")))
+    server.app.add_api_route("/test/http-499", _raise(HTTPException(499, "client went away")))
+    server.app.add_api_route("/test/http-500", _raise(HTTPException(500, "raised as a 500")))
     with server:
         wait_ready(server.url)
         yield server.url
@@ -347,7 +349,9 @@ def test_a_bug_is_a_json_500_naming_the_exception_type_only(url):
     "path, status, code, message",
     [("/test/http-409", 409, "invalid_request", "conflict here"), ("/test/http-502", 502, "internal_error",
                                                                      "bad gateway here"),
-     ("/test/http-400", 400, "invalid_json", "the request body is not valid JSON")],
+     ("/test/http-400", 400, "invalid_json", "the request body is not valid JSON"),
+     ("/test/http-499", 499, "invalid_request", "client went away"),
+     ("/test/http-500", 500, "internal_error", "raised as a 500")],
 )
 def test_an_unmapped_http_exception_keeps_its_status_in_the_contracts_shape(url, path, status, code, message):
     response = httpx.get(url + path)
@@ -380,3 +384,10 @@ def test_a_validation_failure_without_details_is_still_a_422_in_the_contracts_sh
     error = validation_error([])
     assert (error.status_code, error.code, error.field) == (422, "invalid_request", None)
     assert error.message == "the request is not valid"
+
+
+def test_a_404_names_the_method_and_the_path_cut_at_200_characters(url):
+    assert httpx.delete(url + "/nowhere").json()["error"]["message"] == "no route DELETE /nowhere"
+    long = "/" + "p" * 300
+    message = httpx.get(url + long).json()["error"]["message"]
+    assert message == f"no route GET {long[:200]}"
