@@ -97,13 +97,14 @@ def binding(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tr
         at = first_name_position(encoded.input_ids, encoded.prompt_length, name_ids)
         if at is None or encoded.input_ids[at] != name_ids[held]:
             raise ValueError(f"{record.id}: the reference trace's first object name is not the held {held}")
-        logits = bundle.model(**model_inputs(collator([example]))).logits[0, at - 1].float()  # [V]
+        logits = bundle.model(**model_inputs(collator.collate([encoded]))).logits[0, at - 1].float()  # [V]
         log_probs = torch.log_softmax(logits, dim=-1)
         top1.append(rank_names(log_probs, name_ids)[0] == held)
         p_held.append(math.exp(float(log_probs[name_ids[held]])))
         movable = movable_names(names, record.constraints)
         chance.append(1.0 / max(1, len(movable)))
-        chance_goal.append(1.0 / max(1, len([n for n in movable if n in goal_names(record.goal)])))
+        in_goal = goal_names(record.goal)
+        chance_goal.append(1.0 / max(1, len([n for n in movable if n in in_goal])))
     if not top1:
         raise ValueError(f"{checkpoint}: none of the examples has an object held; give a dataset of mid-episode states")
     n = len(top1)

@@ -157,7 +157,10 @@ class Collator:
 
     # ---- a batch -------------------------------------------------------------------------------------------------
     def __call__(self, examples: Sequence[TrainingExample]) -> dict:
-        encoded = [self.encode(e) for e in examples]
+        return self.collate([self.encode(e) for e in examples])
+
+    def collate(self, encoded: Sequence[EncodedExample]) -> dict:
+        """The batch of examples already encoded (a caller that needs their positions encodes them once)."""
         length = max(len(e.input_ids) for e in encoded)
 
         def padded(rows, value, dtype):
