@@ -38,11 +38,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(checkpoint: Path) -> tuple[subprocess.Popen, str]:
+def start_server(checkpoint: Path, *options: str) -> tuple[subprocess.Popen, str]:
+    """``python -m server`` on a free loopback port with one torch thread, and ``options`` (more flags)."""
     port = free_port()
     process = subprocess.Popen(
         [sys.executable, "-m", "server", "--checkpoint", str(checkpoint), "--host", "127.0.0.1", "--port", str(port),
-         "--torch-threads", "1", "--log-level", "warning"],
+         "--torch-threads", "1", "--log-level", "warning", *options],
         cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         text=True,
     )

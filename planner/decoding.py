@@ -59,7 +59,7 @@ import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Optional
+from typing import TYPE_CHECKING, Callable, Iterator, Optional
 from typing import Sequence
 
 import torch
@@ -71,6 +71,9 @@ from .grammar import ANSWER_CLOSE, ANSWER_OPEN, THINK_CLOSE, THINK_OPEN, PromptS
 from .grammar import STEP_MARK  # the grammar's own step marker, so runtime and parser agree
 from .interface import check_deadline
 from .modeling import ModelLoadError, PlannerModel, single_token_id
+
+if TYPE_CHECKING:
+    from .batching import BatchEngine
 
 log = logging.getLogger(__name__)
 
@@ -297,12 +300,18 @@ class Decoder:
         deadline: Optional[float] = None,
         cancelled: Optional[threading.Event] = None,
         oracle_latents: Optional[torch.Tensor] = None,
+        engine: Optional["BatchEngine"] = None,
     ) -> DecodeOutput:
         """``deadline`` / ``cancelled`` (``planner.interface.check_deadline``) are checked before every decode step and,
         during the prefill, before every vision block and decoder layer (``checked_between_layers``).
-        ``oracle_latents`` [M, K, d]: mode ``oracle``'s ground-truth latents, one per thought in order."""
+        ``oracle_latents`` [M, K, d]: mode ``oracle``'s ground-truth latents, one per thought in order.
+        ``engine``: decode in its batch (``planner.batching``) rather than alone; the output is the same."""
         check = functools.partial(check_deadline, deadline, cancelled)
-        return _Run(self, batch, settings, check, oracle_latents).run()
+        run = _Run(self, batch, settings, check, oracle_latents, engine)
+        try:
+            return run.run()
+        finally:
+            run.seq.close()  # a batched sequence leaves the batch however the request ended
 
 
 @contextmanager
@@ -315,7 +324,14 @@ def checked_between_layers(model, check: Callable[[], None]) -> Iterator[None]:
     and a stop costs at most one layer's share of it (1/36 of a prefill on the 8B; 1/2 on the 2-layer tiny model).
     They are removed before decoding, so a compiled step never sees them."""
     layers = [*model.model.visual.blocks, *model.model.language_model.layers]
-    handles = [layer.register_forward_pre_hook(lambda module, args: check()) for layer in layers]
+    # Only this thread's forwards: other requests' prefills and the batch's steps run the same layers meanwhile.
+    owner = threading.get_ident()
+
+    def hook(module, args) -> None:
+        if threading.get_ident() == owner:
+            check()
+
+    handles = [layer.register_forward_pre_hook(hook) for layer in layers]
     try:
         yield
     finally:
@@ -480,12 +496,15 @@ class CachedSequence:
             self.filled[..., self.length : self.length + n] = False
             self.logits = None
 
+    def close(self) -> None:
+        """Nothing to give back: the cache goes with the request (``BatchedSequence.close`` leaves a batch)."""
+
 
 class _Run:
     """One request's decoding: sampling, the mode policy, the reasoning budget and the step tracking."""
 
     def __init__(self, decoder: Decoder, batch, settings: DecodeSettings, check: Callable[[], None],
-                 oracle_latents: Optional[torch.Tensor] = None):
+                 oracle_latents: Optional[torch.Tensor] = None, engine: Optional["BatchEngine"] = None):
         self.d = decoder
         self.settings = settings
         self.check = check  # raises once the request's deadline passed or it was cancelled
@@ -521,7 +540,9 @@ class _Run:
         capacity = settings.max_new_tokens + self.forced_span_len + 8
         check()
         with checked_between_layers(decoder.model, check):
-            self.seq = CachedSequence(decoder, batch, capacity)
+            # In a batch the prefill's cache is copied into the batch's, so it needs no room past the prompt.
+            prefilled = CachedSequence(decoder, batch, capacity, allotment=0 if engine else 256)
+        self.seq = engine.open(prefilled) if engine is not None else prefilled
         self.prefill_ms = (time.perf_counter() - started) * 1e3
 
     # ---- state ---------------------------------------------------------------------------------------------------

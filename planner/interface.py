@@ -68,9 +68,15 @@ class Planner(ABC):
 
     name: str
     kind: str
+    # How many calls the server runs at once on this planner: 1, one at a time, unless it batches them
+    # (``ModelPlanner`` with ``max_batch_size``).
+    concurrency: int = 1
 
     @abstractmethod
     def info(self) -> PlannerInfo: ...
+
+    def close(self) -> None:
+        """Give back what the planner holds beyond its weights (threads); called once the server stops."""
 
     def identity(self) -> CheckpointIdentity:
         info = self.info()

@@ -16,6 +16,7 @@ from PIL import Image
 
 from apivot_client.models import PRIMITIVE_OPS, PlannerInfo, PlanRequest, SceneObject, Usage
 
+from .batching import BatchEngine
 from .decoding import DecodeOutput, DecodeSettings, Decoder
 from .errors import PlanRequestError, PromptTooLong
 from .grammar import parse_output
@@ -38,6 +39,7 @@ class ModelPlanner(Planner):
         *,
         compile_decode: bool = False,
         max_prompt_tokens: Optional[int] = None,
+        max_batch_size: int = 1,
     ):
         self.name = name
         self.max_prompt_tokens = max_prompt_tokens
@@ -45,6 +47,10 @@ class ModelPlanner(Planner):
         self.manifest = manifest
         self.bundle = bundle
         self.decoder = Decoder(bundle, compile_step=compile_decode)
+        # max_batch_size > 1: up to that many calls decode together (planner.batching); 1: one at a time, alone.
+        self.engine = BatchEngine(self.decoder, max_batch_size) if max_batch_size > 1 else None
+        self.concurrency = max_batch_size
+        self._encode_lock = threading.Lock()  # the tokenizer is not safe to call from several threads at once
         self._info = PlannerInfo(
             name=name,
             kind=self.kind,
@@ -70,11 +76,12 @@ class ModelPlanner(Planner):
         compile_decode: bool = False,
         attn_implementation: Optional[str] = None,
         max_prompt_tokens: Optional[int] = None,
+        max_batch_size: int = 1,
     ) -> "ModelPlanner":
         """Load a model checkpoint; nothing is downloaded unless ``allow_download``. ``device`` / ``dtype``: as
         ``planner.modeling.select_device`` reads them; ``attn_implementation``: transformers' attention kernel;
         ``compile_decode``: compile the decode step at ``warmup`` (see ``planner.decoding``); ``max_prompt_tokens``:
-        see ``prompt_token_limit``."""
+        see ``prompt_token_limit``; ``max_batch_size``: how many calls decode together in one batch."""
         checkpoint_dir = Path(checkpoint_dir)
         manifest = manifest or Manifest.load(checkpoint_dir)
         bundle = load_planner_model(
@@ -88,7 +95,12 @@ class ModelPlanner(Planner):
             bundle,
             compile_decode=compile_decode,
             max_prompt_tokens=max_prompt_tokens,
+            max_batch_size=max_batch_size,
         )
+
+    def close(self) -> None:
+        if self.engine is not None:
+            self.engine.close()
 
     def info(self) -> PlannerInfo:
         return self._info
@@ -105,6 +117,8 @@ class ModelPlanner(Planner):
         batch = self.decoder.encode_prompt(Image.new("RGB", (64, 64)), self.prompt(request))
         self.decoder.warmup(batch)
         self._result(request, self.decoder.decode(batch, settings_for(request)), 0.0)  # whatever max_prompt_tokens is
+        if self.engine is not None:
+            self.decoder.decode(batch, settings_for(request), engine=self.engine)
 
     def prompt(self, request: PlanRequest) -> str:
         return build_prompt(
@@ -138,7 +152,8 @@ class ModelPlanner(Planner):
         oracle_images: Optional[list[Image.Image]] = None,
     ) -> PlanResult:
         started = time.perf_counter()
-        batch = self.decoder.encode_prompt(image, self.prompt(request))
+        with self._encode_lock:
+            batch = self.decoder.encode_prompt(image, self.prompt(request))
         check_deadline(deadline, cancelled)
         prompt_tokens, limit = int(batch["input_ids"].shape[1]), self.prompt_token_limit(request)
         if prompt_tokens > limit:  # before any forward: the prefill's cost grows with the square of the length
@@ -149,7 +164,7 @@ class ModelPlanner(Planner):
         oracle_latents = self.oracle_latents(oracle_images) if request.mode == "oracle" else None
         preprocess_ms = (time.perf_counter() - started) * 1e3
         out = self.decoder.decode(batch, settings_for(request), deadline=deadline, cancelled=cancelled,
-                                  oracle_latents=oracle_latents)
+                                  oracle_latents=oracle_latents, engine=self.engine)
         return self._result(request, out, preprocess_ms)
 
     def oracle_latents(self, images: Optional[list[Image.Image]]) -> torch.Tensor:

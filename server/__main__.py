@@ -40,6 +40,11 @@ def serve(
     torch_threads: Optional[int] = typer.Option(
         DEFAULTS.torch_threads, help="torch intra-op threads, set before planners load (default: torch's, one per core)."
     ),
+    max_batch_size: int = typer.Option(
+        DEFAULTS.max_batch_size,
+        help="Model planners: calls decoded together, sharing each forward (in-flight batching); 1: one at a time. "
+        "Batched steps run eagerly (--compile-decode compiles the batch-1 step only).",
+    ),
     compile_decode: bool = typer.Option(
         DEFAULTS.compile_decode,
         help="Compile model planners' decode step (one token, one visual thought) with torch.compile at warm-up (slower start, faster "
@@ -93,6 +98,7 @@ def serve(
         request_timeout_s=request_timeout_s,
         log_level=log_level,
         torch_threads=torch_threads,
+        max_batch_size=max_batch_size,
         compile_decode=compile_decode,
         device=device,
         dtype=dtype,

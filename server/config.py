@@ -49,6 +49,7 @@ class ServerConfig:
     request_timeout_s: float = 120.0  # from arrival; past it, 504 (the planner gets it as its deadline)
     log_level: str = "info"
     torch_threads: Optional[int] = None  # torch intra-op threads, set before planners load (None: torch's default)
+    max_batch_size: int = 1  # model planners: calls decoded together in one batch (planner.batching); 1: one at a time
     compile_decode: bool = False  # model planners compile their decode step (one token, one visual thought) at warm-up (torch.compile)
     device: str = "auto"  # model planners' device: auto (cuda when present, else cpu), cpu, cuda, cuda:N
     dtype: str = "auto"  # model planners' weights: auto (bfloat16 on cuda, float32 on cpu), float32, bfloat16, float16
@@ -71,6 +72,7 @@ class ServerConfig:
             "max_image_pixels": self.max_image_pixels,
             "queue_size": self.queue_size,
             "decode_workers": self.decode_workers,
+            "max_batch_size": self.max_batch_size,
             "max_connections": self.max_connections,
         }
         for name, value in limits.items():
@@ -113,7 +115,8 @@ class ServerConfig:
     def model_options(self) -> dict:
         """What every model planner is loaded with (``ModelPlanner.from_checkpoint``'s keyword arguments)."""
         return {"compile_decode": self.compile_decode, "device": self.device, "dtype": self.dtype,
-                "attn_implementation": self.attn_implementation, "max_prompt_tokens": self.max_prompt_tokens}
+                "attn_implementation": self.attn_implementation, "max_prompt_tokens": self.max_prompt_tokens,
+                "max_batch_size": self.max_batch_size}
 
 # A bearer token as RFC 6750 allows it, but any printable ASCII but the space: what a client can send in a header.
 _API_KEY = re.compile(r"^[\x21-\x7e]+$")

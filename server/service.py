@@ -56,7 +56,8 @@ class PlannerWorker:
         self.info: PlannerInfo = planner.info()
         self.identity: CheckpointIdentity = planner.identity()
         self.queue_size = queue_size
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"planner-{planner.name}")
+        # One thread per call the planner runs at once: 1, or its batch size when it batches (planner.batching).
+        self._executor = ThreadPoolExecutor(max_workers=planner.concurrency, thread_name_prefix=f"planner-{planner.name}")
         self._lock = threading.Lock()
         self._admitted = 0
         self._mean_service_s = 1.0  # until measured
@@ -67,7 +68,7 @@ class PlannerWorker:
         call is counted out by ``release`` or, once submitted, when its job ends."""
         with self._lock:
             if self._admitted >= self.queue_size:
-                wait_s = max(1, math.ceil(self._mean_service_s * self._admitted))
+                wait_s = max(1, math.ceil(self._mean_service_s * self._admitted / self.planner.concurrency))
                 raise ApiError(
                     503,
                     "queue_full",
@@ -101,6 +102,7 @@ class PlannerWorker:
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
+        self.planner.close()
 
 
 @dataclass

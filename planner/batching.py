@@ -1,0 +1,313 @@
+"""In-flight batching: the requests a planner is decoding share one forward per step.
+
+Each request keeps its own policy (``planner.decoding._Run``: mode, budgets, sampling, grammar tracking) on its own
+thread, and its own prefill (the image, M-RoPE grid positions, DeepStack: the model's forward, batch 1). What it
+shares is every later forward: its ``BatchedSequence`` hands each feed (a token, a visual thought's K + 2 tokens,
+the close of the reasoning section) to the ``BatchEngine``, whose thread waits until every sequence in the batch has
+handed in its next feed, runs them as one forward over one KV cache, and hands each its hidden states and logits.
+A request joins at the first step after its prefill and leaves the moment it returns (finished, past its deadline,
+cancelled): its thread stops handing in feeds, so nothing else is needed for cancellation.
+
+The cache (``BatchedCache``): keys and values of all rows in one tensor per layer, [B, H_kv, S, h], with one write
+pointer ``end`` shared by the rows: a step writes its n positions at slots [end, end + n) of every row and moves
+``end`` by n. Rows differ in length, so each row's tokens sit wherever they were written; ``filled`` [B, S] says
+which slots hold a row's tokens, and the attention mask of a step is exactly that (plus causal within the step).
+What differs between rows never needs a row of its own:
+
+- feeds of different lengths in one step (a visual thought beside single tokens) are padded to the longest; a
+  shorter feed's padding positions compute (causally, so they stay finite) and their slots stay unfilled;
+- a rewind (``always`` mode taking a step marker back, the second forward of a ``projected`` thought) unmarks the
+  row's last slots;
+- positions are each row's own: its rotary tables come from its own prefill, so a token's position never depends on
+  its slot (keys are rotated before they are cached);
+- a new row's prompt keys are copied to the slots just before ``end``.
+
+Unfilled slots (padding, rewinds, other rows' longer steps) are holes. When a step does not fit, the cache is laid
+out again: each row's tokens copied, in order, to end at one new ``end``, so the holes go and S stays a small
+multiple of the longest row. Attention runs over the slots from the oldest row's first token to ``end``.
+
+A request's output does not depend on the batch: every row is computed from its own inputs, its own slots and its
+own positions, and masked slots contribute nothing. Batched kernels may round differently from batch-1 ones (float
+reductions in another order), so equality is of greedy traces, not of bits (tests/test_batching.py).
+
+Shapes: B = rows of the batch (``max_batch_size``), S = slots, n = the step's longest feed, W = the slots attended
+(from the oldest row's first to the step's last), d = hidden size, h = head size, V = vocabulary rows.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+log = logging.getLogger(__name__)
+
+# Room a layout leaves after the longest row, so that a few hundred steps pass before the next one.
+_ALLOTMENT = 256
+
+
+class BatchedCache:
+    """Keys and values of B rows, [B, H_kv, S, h] per layer; the decoder layers write a step through ``update``."""
+
+    def __init__(self, text_config, rows: int, slots: int, device: torch.device, dtype: torch.dtype):
+        heads = text_config.num_key_value_heads
+        head_dim = getattr(text_config, "head_dim", None) or text_config.hidden_size // text_config.num_attention_heads
+        shape = (rows, heads, slots, head_dim)
+        self.keys = [torch.zeros(shape, device=device, dtype=dtype) for _ in range(text_config.num_hidden_layers)]
+        self.values = [torch.zeros(shape, device=device, dtype=dtype) for _ in range(text_config.num_hidden_layers)]
+        self.slots = slots
+        # The step being run: rows [0, rows) write slots [at, at + n) and attend to slots [start, at + n).
+        self.rows, self.start, self.at = rows, 0, 0
+
+    def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int, **_) -> tuple:
+        n = key_states.shape[2]
+        keys, values = self.keys[layer_idx][: self.rows], self.values[layer_idx][: self.rows]
+        keys[:, :, self.at : self.at + n] = key_states
+        values[:, :, self.at : self.at + n] = value_states
+        return keys[:, :, self.start : self.at + n], values[:, :, self.start : self.at + n]
+
+
+@dataclass
+class _Feed:
+    ids: list[int]
+    pad_inputs: Optional[torch.Tensor]  # [K, d]: the pads' input embeddings, or None for the pad embedding
+
+
+class BatchedSequence:
+    """One request's view of the batch, with ``CachedSequence``'s interface: ``feed``, ``rewind``, ``logits``.
+
+    Created by ``BatchEngine.open`` on the request's thread after its prefill; ``close`` leaves the batch."""
+
+    def __init__(self, engine: "BatchEngine", prefilled):
+        self.engine = engine
+        self.prompt_length = self.length = prefilled.length
+        self.max_length = prefilled.max_length
+        self.cos, self.sin = prefilled.cos, prefilled.sin  # [capacity, 1, h]: positions of the generated tokens
+        self.logits: Optional[torch.Tensor] = prefilled.logits  # [V]
+        # The prompt's keys and values ([1, H_kv, L, h] per layer) until the engine copies them into its row.
+        self.prompt_kv = [(layer.keys[:, :, : self.length], layer.values[:, :, : self.length])
+                          for layer in prefilled.cache.layers]
+        self.row: Optional[int] = None
+        self.slots: list[int] = []  # the slot of each of its tokens, in order
+        self.pending: Optional[_Feed] = None
+        self.result: Optional[tuple] = None
+        self.closed = False
+
+    def feed(self, ids: list[int], *, pad_inputs: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """One step of the batch over ``ids`` (n tokens); returns their last-layer hidden states [n, d]."""
+        if self.length + len(ids) > self.max_length:
+            raise ValueError(f"this sequence holds {self.max_length} tokens; {self.length} are in, "
+                             f"{len(ids)} more do not fit")
+        if pad_inputs is not None:
+            pads = sum(token == self.engine.pad_id for token in ids)
+            if pads != pad_inputs.shape[0]:
+                raise ValueError(f"{pads} pads in the chunk but {pad_inputs.shape[0]} pad inputs")
+        hidden, logits = self.engine.run_step(self, _Feed(list(ids), pad_inputs))
+        self.logits = logits
+        self.length += len(ids)
+        return hidden
+
+    def rewind(self, n: int) -> None:
+        """Forget the last n fed tokens; their slots become holes."""
+        if n:
+            self.engine.unfill(self, n)
+            self.length -= n
+            self.logits = None
+
+    def close(self) -> None:
+        self.engine.leave(self)
+
+
+class BatchEngine:
+    """The batch of one planner: a thread that runs a step once every open sequence has handed in its feed."""
+
+    def __init__(self, decoder, max_batch_size: int):
+        if max_batch_size < 1:
+            raise ValueError(f"max_batch_size must be >= 1, got {max_batch_size}")
+        self.decoder = decoder
+        self.max_batch_size = max_batch_size
+        self.pad_id = decoder.vt.pad
+        bundle = decoder.bundle
+        self.device, self.dtype = bundle.device, bundle.dtype
+        self.text_config = decoder.model.config.text_config
+        self.cache = BatchedCache(self.text_config, max_batch_size, _ALLOTMENT, self.device, self.dtype)
+        self.filled = torch.zeros(max_batch_size, self.cache.slots, dtype=torch.bool, device=self.device)  # [B, S]
+        self.end = 0  # the shared write pointer
+        self.members: list[BatchedSequence] = []
+        self.free_rows = list(range(max_batch_size))
+        self.steps = 0  # forwards run (batches of any size); the benchmark reads it
+        self.fed = 0  # sequence-steps fed (each member of each step)
+        self.layouts = 0  # times the cache was laid out again
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._loop, name="batch-engine", daemon=True)
+        self._thread.start()
+
+    # ---- the requests' side (their threads) ----------------------------------------------------------------------
+    def open(self, prefilled) -> BatchedSequence:
+        """A sequence for a request whose prefill (a ``CachedSequence``) just ran; it joins at the next step."""
+        sequence = BatchedSequence(self, prefilled)
+        with self._cond:
+            if self._closed:
+                raise RuntimeError("the batch engine is closed")
+            if len(self.members) >= self.max_batch_size:
+                raise RuntimeError(f"the batch holds {self.max_batch_size} sequences already")
+            self.members.append(sequence)
+        return sequence
+
+    def run_step(self, sequence: BatchedSequence, feed: _Feed) -> tuple:
+        with self._cond:
+            if sequence.closed:
+                raise RuntimeError("this sequence left the batch")
+            sequence.pending, sequence.result = feed, None
+            self._cond.notify_all()
+            while sequence.result is None:
+                self._cond.wait()
+            result, sequence.result = sequence.result, None
+        if isinstance(result, BaseException):
+            raise RuntimeError(f"the batched step failed: {result}") from result
+        return result
+
+    def unfill(self, sequence: BatchedSequence, n: int) -> None:
+        with self._cond:  # the engine's thread reads ``filled`` only while every member waits, this one included
+            dropped, sequence.slots[-n:] = sequence.slots[-n:], []
+            if sequence.row is not None:
+                self.filled[sequence.row, dropped] = False
+
+    def leave(self, sequence: BatchedSequence) -> None:
+        with self._cond:
+            if sequence.closed:
+                return
+            sequence.closed = True
+            self.members.remove(sequence)
+            if sequence.row is not None:
+                self.filled[sequence.row] = False
+                self.free_rows.append(sequence.row)
+                self.free_rows.sort()
+                sequence.row = None
+            sequence.prompt_kv = []
+            self._cond.notify_all()  # the others may all be waiting on this one
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(timeout=5)
+
+    # ---- the engine's thread -------------------------------------------------------------------------------------
+    def _loop(self) -> None:
+        with torch.inference_mode():
+            while True:
+                with self._cond:
+                    while not self._closed and not (self.members and all(m.pending for m in self.members)):
+                        self._cond.wait()
+                    if self._closed:
+                        return
+                    members = list(self.members)
+                    try:
+                        results = self._step(members)
+                    except Exception as exc:  # every member's request fails with it; the engine goes on
+                        log.exception("batched step failed")
+                        results = [exc] * len(members)
+                    for member, result in zip(members, results):
+                        member.pending, member.result = None, result
+                    self._cond.notify_all()
+
+    def _step(self, members: list[BatchedSequence]) -> list[tuple]:
+        """One forward over every member's pending feed; returns (hidden [n_b, d], logits [V]) per member."""
+        n = max(len(m.pending.ids) for m in members)
+        self._make_room(members, n)
+        rows = max(m.row for m in members) + 1
+        device = self.device
+
+        ids = torch.full((rows, n), self.pad_id, dtype=torch.long, device=device)  # padding: any token computes
+        for m in members:
+            ids[m.row, : len(m.pending.ids)] = torch.tensor(m.pending.ids, device=device)
+        embeds = self.decoder.language_model.embed_tokens(ids)  # [rows, n, d]
+        head_dim = members[0].cos.shape[-1]
+        cos = torch.ones(rows, n, head_dim, dtype=embeds.dtype, device=device)  # idle rows: position-free
+        sin = torch.zeros(rows, n, head_dim, dtype=embeds.dtype, device=device)
+        for m in members:
+            feed = m.pending
+            if feed.pad_inputs is not None:
+                pads = ids[m.row] == self.pad_id
+                pads[len(feed.ids):] = False
+                embeds[m.row, pads] = feed.pad_inputs.to(embeds.dtype)
+            at = m.length - m.prompt_length  # its first generated position in this step
+            index = torch.arange(at, at + n, device=device).clamp(max=m.cos.shape[0] - 1)
+            cos[m.row], sin[m.row] = m.cos[index, 0], m.sin[index, 0]
+
+        start = min(m.slots[0] for m in members)
+        width = self.end + n - start
+        mask = torch.zeros(rows, 1, n, width, dtype=torch.bool, device=device)  # [rows, 1, n, W]
+        mask[:, 0, :, : self.end - start] = self.filled[:rows, None, start : self.end]
+        mask[:, 0, :, self.end - start :] = torch.ones(n, n, dtype=torch.bool, device=device).tril()
+
+        self.cache.rows, self.cache.start, self.cache.at = rows, start, self.end
+        text_model = self.decoder.language_model
+        hidden = embeds
+        for layer in text_model.layers:
+            hidden = layer(hidden, position_embeddings=(cos, sin), attention_mask=mask, cache=self.cache)
+        hidden = text_model.norm(hidden)  # [rows, n, d]
+        last = torch.tensor([len(m.pending.ids) - 1 for m in members], device=device)
+        member_rows = torch.tensor([m.row for m in members], device=device)
+        logits = self.decoder.lm_head(hidden[member_rows, last]).float()  # [members, V]
+
+        results = []
+        for i, m in enumerate(members):
+            k = len(m.pending.ids)
+            slots = range(self.end, self.end + k)
+            self.filled[m.row, self.end : self.end + k] = True
+            m.slots.extend(slots)
+            results.append((hidden[m.row, :k], logits[i]))
+        self.end += n
+        self.steps += 1
+        self.fed += len(members)
+        return results
+
+    def _make_room(self, members: list[BatchedSequence], n: int) -> None:
+        """Give joining members their rows, and lay the cache out again when the step does not fit."""
+        joining = [m for m in members if m.row is None]
+        longest_prompt = max((m.prompt_length for m in joining), default=0)
+        if self.end + n <= self.cache.slots and self.end >= longest_prompt:
+            for m in joining:
+                self._admit(m, self.end)
+            return
+        longest = max([len(m.slots) for m in members if m.row is not None] + [longest_prompt])
+        self._layout(members, end=longest, slots=2 * (longest + n) + _ALLOTMENT)
+        for m in joining:
+            self._admit(m, self.end)
+
+    def _admit(self, member: BatchedSequence, end: int) -> None:
+        """Copy a joining member's prompt keys and values to slots [end - L, end) of a free row."""
+        row = self.free_rows.pop(0)
+        length = member.prompt_length
+        for layer_idx, (keys, values) in enumerate(member.prompt_kv):
+            self.cache.keys[layer_idx][row, :, end - length : end] = keys[0]
+            self.cache.values[layer_idx][row, :, end - length : end] = values[0]
+        self.filled[row] = False
+        self.filled[row, end - length : end] = True
+        member.row, member.slots, member.prompt_kv = row, list(range(end - length, end)), []
+
+    def _layout(self, members: list[BatchedSequence], *, end: int, slots: int) -> None:
+        """A new cache of ``slots`` slots in which each row's tokens, in order, end at slot ``end``: no holes."""
+        old_cache, old_filled = self.cache, self.filled
+        self.cache = BatchedCache(self.text_config, self.max_batch_size, slots, self.device, self.dtype)
+        self.filled = torch.zeros(self.max_batch_size, slots, dtype=torch.bool, device=self.device)
+        for m in members:
+            if m.row is None:
+                continue
+            source = torch.tensor(m.slots, dtype=torch.long, device=self.device)
+            target = range(end - len(m.slots), end)
+            for layer_idx in range(len(old_cache.keys)):
+                self.cache.keys[layer_idx][m.row, :, target.start : target.stop] = old_cache.keys[layer_idx][m.row][:, source]
+                self.cache.values[layer_idx][m.row, :, target.start : target.stop] = old_cache.values[layer_idx][m.row][:, source]
+            self.filled[m.row, target.start : target.stop] = True
+            m.slots = list(target)
+        del old_filled
+        self.end = end
+        self.layouts += 1
+        log.debug("batch cache laid out again: %d slots, end %d, %d rows", slots, end, len(members))
