@@ -136,6 +136,8 @@ class BatchEngine:
         self.cache = BatchedCache(self.text_config, max_batch_size, _ALLOTMENT, self.device, self.dtype)
         self.filled = torch.zeros(max_batch_size, self.cache.slots, dtype=torch.bool, device=self.device)  # [B, S]
         self.end = 0  # the shared write pointer
+        # Each row's rotary embeddings by generated position, copied from its sequence's own at admission: [B, C, h].
+        self.rope_cos = self.rope_sin = torch.zeros(max_batch_size, 1, 1, device=self.device, dtype=self.dtype)
         self.members: list[BatchedSequence] = []
         self.free_rows = list(range(max_batch_size))
         self.steps = 0  # forwards run (batches of any size); the benchmark reads it
@@ -222,27 +224,28 @@ class BatchEngine:
         self._make_room(members, n)
         rows = max(m.row for m in members) + 1
         device = self.device
-
-        ids = torch.full((rows, n), self.pad_id, dtype=torch.long, device=device)  # padding: any token computes
+        lengths = [0] * rows  # tokens each row feeds (0: an idle row)
+        at = [0] * rows  # index of each row's first fed token among its generated positions
+        padded = [[self.pad_id] * n for _ in range(rows)]  # padding: any token computes, its slot stays unfilled
         for m in members:
-            ids[m.row, : len(m.pending.ids)] = torch.tensor(m.pending.ids, device=device)
+            lengths[m.row], at[m.row] = len(m.pending.ids), m.length - m.prompt_length
+            padded[m.row][: lengths[m.row]] = m.pending.ids
+        ids = torch.tensor(padded, dtype=torch.long, device=device)  # [rows, n]
         embeds = self.decoder.language_model.embed_tokens(ids)  # [rows, n, d]
-        head_dim = members[0].cos.shape[-1]
-        cos = torch.ones(rows, n, head_dim, dtype=embeds.dtype, device=device)  # idle rows: position-free
-        sin = torch.zeros(rows, n, head_dim, dtype=embeds.dtype, device=device)
         for m in members:
-            feed = m.pending
-            if feed.pad_inputs is not None:
+            if m.pending.pad_inputs is not None:
                 pads = ids[m.row] == self.pad_id
-                pads[len(feed.ids):] = False
-                embeds[m.row, pads] = feed.pad_inputs.to(embeds.dtype)
-            at = m.length - m.prompt_length  # its first generated position in this step
-            index = torch.arange(at, at + n, device=device).clamp(max=m.cos.shape[0] - 1)
-            cos[m.row], sin[m.row] = m.cos[index, 0], m.sin[index, 0]
+                pads[lengths[m.row] :] = False
+                embeds[m.row, pads] = m.pending.pad_inputs.to(embeds.dtype)
+        # Each row's rotary embeddings from its own table (idle rows' tables are zeros: finite, never read).
+        offsets = torch.arange(n, device=device)
+        index = (torch.tensor(at, device=device)[:, None] + offsets).clamp(max=self.rope_cos.shape[1] - 1)  # [rows, n]
+        row_index = torch.arange(rows, device=device)[:, None]
+        cos, sin = self.rope_cos[row_index, index], self.rope_sin[row_index, index]  # [rows, n, h]
 
         start = min(m.slots[0] for m in members)
         width = self.end + n - start
-        mask = torch.zeros(rows, 1, n, width, dtype=torch.bool, device=device)  # [rows, 1, n, W]
+        mask = torch.empty(rows, 1, n, width, dtype=torch.bool, device=device)  # [rows, 1, n, W]
         mask[:, 0, :, : self.end - start] = self.filled[:rows, None, start : self.end]
         mask[:, 0, :, self.end - start :] = torch.ones(n, n, dtype=torch.bool, device=device).tril()
 
@@ -252,16 +255,16 @@ class BatchEngine:
         for layer in text_model.layers:
             hidden = layer(hidden, position_embeddings=(cos, sin), attention_mask=mask, cache=self.cache)
         hidden = text_model.norm(hidden)  # [rows, n, d]
-        last = torch.tensor([len(m.pending.ids) - 1 for m in members], device=device)
-        member_rows = torch.tensor([m.row for m in members], device=device)
-        logits = self.decoder.lm_head(hidden[member_rows, last]).float()  # [members, V]
+        member_rows = [m.row for m in members]
+        last = torch.tensor([lengths[r] - 1 for r in member_rows], device=device)
+        logits = self.decoder.lm_head(hidden[torch.tensor(member_rows, device=device), last]).float()  # [members, V]
 
+        fed = torch.tensor(lengths, device=device)[:, None] > offsets  # [rows, n]: the slots now holding tokens
+        self.filled[:rows, self.end : self.end + n] = fed
         results = []
         for i, m in enumerate(members):
-            k = len(m.pending.ids)
-            slots = range(self.end, self.end + k)
-            self.filled[m.row, self.end : self.end + k] = True
-            m.slots.extend(slots)
+            k = lengths[m.row]
+            m.slots.extend(range(self.end, self.end + k))
             results.append((hidden[m.row, :k], logits[i]))
         self.end += n
         self.steps += 1
@@ -290,6 +293,14 @@ class BatchEngine:
             self.cache.values[layer_idx][row, :, end - length : end] = values[0]
         self.filled[row] = False
         self.filled[row, end - length : end] = True
+        cos, sin = member.cos[:, 0], member.sin[:, 0]  # [capacity, h]
+        if cos.shape[0] > self.rope_cos.shape[1] or cos.shape[1] != self.rope_cos.shape[2]:
+            size = (self.max_batch_size, max(cos.shape[0], self.rope_cos.shape[1]), cos.shape[1])
+            grown_cos, grown_sin = torch.zeros(size, dtype=cos.dtype, device=self.device), torch.zeros(size, dtype=cos.dtype, device=self.device)
+            if self.rope_cos.shape[2] == cos.shape[1]:
+                grown_cos[:, : self.rope_cos.shape[1]], grown_sin[:, : self.rope_sin.shape[1]] = self.rope_cos, self.rope_sin
+            self.rope_cos, self.rope_sin = grown_cos, grown_sin
+        self.rope_cos[row, : cos.shape[0]], self.rope_sin[row, : sin.shape[0]] = cos, sin
         member.row, member.slots, member.prompt_kv = row, list(range(end - length, end)), []
 
     def _layout(self, members: list[BatchedSequence], *, end: int, slots: int) -> None:
