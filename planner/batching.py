@@ -59,15 +59,23 @@ class BatchedCache:
         self.keys = [torch.zeros(shape, device=device, dtype=dtype) for _ in range(text_config.num_hidden_layers)]
         self.values = [torch.zeros(shape, device=device, dtype=dtype) for _ in range(text_config.num_hidden_layers)]
         self.slots = slots
-        # The step being run: rows [0, rows) write slots [at, at + n) and attend to slots [start, at + n).
+        # The forward being run: its rows (``row_index`` [m], or None for rows [0, rows)) write slots [at, at + n)
+        # and attend to slots [start, at + n).
+        self.row_index: Optional[torch.Tensor] = None
         self.rows, self.start, self.at = rows, 0, 0
 
     def update(self, key_states: torch.Tensor, value_states: torch.Tensor, layer_idx: int, **_) -> tuple:
         n = key_states.shape[2]
-        keys, values = self.keys[layer_idx][: self.rows], self.values[layer_idx][: self.rows]
-        keys[:, :, self.at : self.at + n] = key_states
-        values[:, :, self.at : self.at + n] = value_states
-        return keys[:, :, self.start : self.at + n], values[:, :, self.start : self.at + n]
+        keys, values = self.keys[layer_idx], self.values[layer_idx]
+        if self.row_index is None:  # a view of rows [0, rows)
+            keys, values = keys[: self.rows], values[: self.rows]
+            keys[:, :, self.at : self.at + n] = key_states
+            values[:, :, self.at : self.at + n] = value_states
+            return keys[:, :, self.start : self.at + n], values[:, :, self.start : self.at + n]
+        rows = self.row_index  # some rows: written in place, read as a copy of their attended slots
+        keys[rows, :, self.at : self.at + n] = key_states
+        values[rows, :, self.at : self.at + n] = value_states
+        return keys[rows, :, self.start : self.at + n], values[rows, :, self.start : self.at + n]
 
 
 @dataclass
@@ -143,6 +151,7 @@ class BatchEngine:
         self.steps = 0  # forwards run (batches of any size); the benchmark reads it
         self.fed = 0  # sequence-steps fed (each member of each step)
         self.layouts = 0  # times the cache was laid out again
+        self.split_steps = 0  # steps whose feeds differed in length (two forwards)
         self._cond = threading.Condition()
         self._closed = False
         self._thread = threading.Thread(target=self._loop, name="batch-engine", daemon=True)
@@ -219,7 +228,14 @@ class BatchEngine:
                     self._cond.notify_all()
 
     def _step(self, members: list[BatchedSequence]) -> list[tuple]:
-        """One forward over every member's pending feed; returns (hidden [n_b, d], logits [V]) per member."""
+        """Every member's pending feed, at slots [end, end + n_b) of its row; returns (hidden [n_b, d], logits [V])
+        per member.
+
+        Feeds of one length run as one forward over the rows. When they differ (a visual thought beside single
+        tokens), the first token of every feed runs over all rows, then the rest of the longer feeds over their rows
+        only: two forwards rather than every row computing the longest feed (on the tiny model on a CPU a
+        [8 rows, 18] forward costs 3x an [8, 1] one). Causal attention makes the split the same function.
+        """
         n = max(len(m.pending.ids) for m in members)
         self._make_room(members, n)
         rows = max(m.row for m in members) + 1
@@ -242,34 +258,53 @@ class BatchEngine:
         index = (torch.tensor(at, device=device)[:, None] + offsets).clamp(max=self.rope_cos.shape[1] - 1)  # [rows, n]
         row_index = torch.arange(rows, device=device)[:, None]
         cos, sin = self.rope_cos[row_index, index], self.rope_sin[row_index, index]  # [rows, n, h]
-
         start = min(m.slots[0] for m in members)
-        width = self.end + n - start
-        mask = torch.empty(rows, 1, n, width, dtype=torch.bool, device=device)  # [rows, 1, n, W]
-        mask[:, 0, :, : self.end - start] = self.filled[:rows, None, start : self.end]
-        mask[:, 0, :, self.end - start :] = torch.ones(n, n, dtype=torch.bool, device=device).tril()
+        fed = torch.tensor(lengths, device=device)[:, None] > offsets  # [rows, n]: the slots that will hold tokens
 
-        self.cache.rows, self.cache.start, self.cache.at = rows, start, self.end
-        text_model = self.decoder.language_model
-        hidden = embeds
-        for layer in text_model.layers:
-            hidden = layer(hidden, position_embeddings=(cos, sin), attention_mask=mask, cache=self.cache)
-        hidden = text_model.norm(hidden)  # [rows, n, d]
-        member_rows = [m.row for m in members]
-        last = torch.tensor([lengths[r] - 1 for r in member_rows], device=device)
-        logits = self.decoder.lm_head(hidden[torch.tensor(member_rows, device=device), last]).float()  # [members, V]
+        longer = [m for m in members if lengths[m.row] > 1]
+        if len(longer) in (0, len(members)) or len({lengths[m.row] for m in members}) == 1:
+            hidden = self._forward(None, rows, embeds, cos, sin, start, self.end)  # [rows, n, d]
+            self.filled[:rows, self.end : self.end + n] = fed
+            states = {m.row: hidden[m.row, : lengths[m.row]] for m in members}
+        else:
+            first = self._forward(None, rows, embeds[:, :1], cos[:, :1], sin[:, :1], start, self.end)  # [rows, 1, d]
+            self.filled[:rows, self.end] = fed[:, 0]
+            rest_rows = torch.tensor([m.row for m in longer], device=device)
+            rest = self._forward(rest_rows, len(longer), embeds[rest_rows, 1:], cos[rest_rows, 1:], sin[rest_rows, 1:],
+                                 start, self.end + 1)  # [longer, n - 1, d]
+            self.filled[rest_rows, self.end + 1 : self.end + n] = fed[rest_rows, 1:]
+            states = {m.row: first[m.row] for m in members}
+            self.split_steps += 1
+            for i, m in enumerate(longer):
+                states[m.row] = torch.cat([first[m.row], rest[i, : lengths[m.row] - 1]])
+        last = torch.stack([states[m.row][-1] for m in members])  # [members, d]
+        logits = self.decoder.lm_head(last).float()  # [members, V]
 
-        fed = torch.tensor(lengths, device=device)[:, None] > offsets  # [rows, n]: the slots now holding tokens
-        self.filled[:rows, self.end : self.end + n] = fed
         results = []
         for i, m in enumerate(members):
-            k = lengths[m.row]
-            m.slots.extend(range(self.end, self.end + k))
-            results.append((hidden[m.row, :k], logits[i]))
+            m.slots.extend(range(self.end, self.end + lengths[m.row]))
+            results.append((states[m.row], logits[i]))
         self.end += n
         self.steps += 1
         self.fed += len(members)
         return results
+
+    def _forward(self, row_index: Optional[torch.Tensor], rows: int, embeds, cos, sin, start: int, at: int):
+        """embeds, cos, sin [m, w, ...] of ``rows`` rows (``row_index``, or rows [0, rows) when None) through the
+        decoder layers, written at slots [at, at + w), attending to each row's filled slots in [start, at) and
+        causally within the w. Returns the last-layer (post-norm) hidden states [m, w, d]."""
+        w = embeds.shape[1]
+        filled = self.filled[:rows] if row_index is None else self.filled[row_index]
+        mask = torch.empty(rows, 1, w, at + w - start, dtype=torch.bool, device=self.device)  # [m, 1, w, W]
+        mask[:, 0, :, : at - start] = filled[:, None, start:at]
+        mask[:, 0, :, at - start :] = torch.ones(w, w, dtype=torch.bool, device=self.device).tril()
+        cache = self.cache
+        cache.row_index, cache.rows, cache.start, cache.at = row_index, rows, start, at
+        text_model = self.decoder.language_model
+        hidden = embeds
+        for layer in text_model.layers:
+            hidden = layer(hidden, position_embeddings=(cos, sin), attention_mask=mask, cache=cache)
+        return text_model.norm(hidden)
 
     def _make_room(self, members: list[BatchedSequence], n: int) -> None:
         """Give joining members their rows, and lay the cache out again when the step does not fit."""

@@ -106,6 +106,7 @@ def test_greedy_traces_of_eight_concurrent_mixed_requests_equal_each_alone(feedb
         assert engine.members == [] and sorted(engine.free_rows) == list(range(8))
         assert engine.fed > engine.steps  # requests did share forwards
         assert engine.layouts >= 2  # the cache filled up and was laid out again, holes and all
+        assert engine.split_steps >= 1  # a visual thought beside single tokens
     finally:
         batched.close()
     assert sum(len(a.trace) for a in alone) > 1000 and sum(a.usage.visual_thoughts for a in alone) >= 6
