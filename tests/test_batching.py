@@ -24,7 +24,8 @@ from planner.registry import load_planner
 from planner.runtime import ModelPlanner
 from server.config import ServerConfig
 
-from test_server_common import serve
+from test_server_common import plan_body, serve
+from test_server_limits import LONG, _start_and_abandon, wait_for_in_flight
 from test_training_common import ROOT
 
 SHIPPED = ROOT / "checkpoints" / "apivot-tiny"
@@ -198,3 +199,26 @@ def test_a_server_with_max_batch_size_answers_concurrent_calls_as_it_answers_the
         assert a.status_code == b.status_code == 200, (a.text, b.text)
         first, second = PlanResponse.model_validate(a.json()), PlanResponse.model_validate(b.json())
         assert second.trace == first.trace and second.usage == first.usage
+
+
+def test_clients_that_disconnect_leave_the_batch_while_another_call_decodes_beside_them(tiny_checkpoint):
+    """Over real HTTP: two calls that would run for minutes and a short one share the batch (the short one waits
+    for neither); each long one leaves the batch once its client goes away, and the short one's trace is its
+    trace alone."""
+    short = plan_body(max_new_tokens=40, mode="always")
+    with serve(tiny_checkpoint, max_batch_size=4, torch_threads=1) as server:
+        planner = httpx.get(server.url + "/planners").json()["default"]
+        engine = server.app.state.service.workers[planner].planner.engine
+        alone = httpx.post(server.url + "/plan", json=short, timeout=60).json()
+        held = [_start_and_abandon(server.url, plan_body(**LONG)) for _ in range(2)]
+        wait_for_in_flight(server.url, planner, 2)
+        beside = httpx.post(server.url + "/plan", json=short, timeout=60).json()
+        assert beside["trace"] == alone["trace"] and beside["timing"]["queue_ms"] < 500
+        held[0].close()
+        wait_for_in_flight(server.url, planner, 1, timeout_s=10)
+        held[1].close()
+        wait_for_in_flight(server.url, planner, 0, timeout_s=10)
+        deadline = time.monotonic() + 10
+        while engine.members and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert engine.members == []
