@@ -180,6 +180,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/PlanResponse'
+            text/event-stream:
+              schema:
+                type: string
+                description: 'With "stream": true: server-sent events `trace` (TraceDelta),
+                  `visual_thought` (VisualThoughtEvent), then `plan` (PlanResponse)
+                  or `error` (StreamError), each `data:` one JSON object.'
         '400':
           description: 'error codes: invalid_json, invalid_image, unsupported_image_format,
             image_too_large, unsupported_feature'
@@ -499,6 +505,10 @@ components:
           type: boolean
           title: Stream
           default: false
+        stream_options:
+          anyOf:
+          - $ref: '#/components/schemas/StreamOptions'
+          - type: 'null'
         mode:
           anyOf:
           - type: string
@@ -868,6 +878,13 @@ components:
           type: boolean
           title: Return Latents
           default: false
+        stream:
+          type: boolean
+          title: Stream
+          description: 'Answer as server-sent events (text/event-stream): `trace`
+            deltas and a `visual_thought` marker per thought while the planner decodes,
+            then `plan` (the response object) or `error`.'
+          default: false
         oracle_images:
           anyOf:
           - items:
@@ -1076,6 +1093,14 @@ components:
       title: SceneObject
       description: A detected object and the image position of its centre, normalised
         to 0-1000 on both axes.
+    StreamOptions:
+      properties:
+        include_usage:
+          type: boolean
+          title: Include Usage
+          default: false
+      type: object
+      title: StreamOptions
     Timing:
       properties:
         queue_ms:

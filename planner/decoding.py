@@ -67,7 +67,7 @@ from PIL import Image
 from tokenizers.decoders import DecodeStream
 from transformers import StaticCache
 
-from .grammar import ANSWER_CLOSE, ANSWER_OPEN, THINK_CLOSE, THINK_OPEN, PromptStyle, split_output
+from .grammar import ANSWER_CLOSE, ANSWER_OPEN, THINK_CLOSE, THINK_OPEN, PromptStyle, settled_length, split_output
 from .grammar import STEP_MARK  # the grammar's own step marker, so runtime and parser agree
 from .interface import check_deadline
 from .modeling import ModelLoadError, PlannerModel, single_token_id
@@ -301,13 +301,15 @@ class Decoder:
         cancelled: Optional[threading.Event] = None,
         oracle_latents: Optional[torch.Tensor] = None,
         engine: Optional["BatchEngine"] = None,
+        on_event: Optional[Callable[[str, dict], None]] = None,
     ) -> DecodeOutput:
         """``deadline`` / ``cancelled`` (``planner.interface.check_deadline``) are checked before every decode step and,
         during the prefill, before every vision block and decoder layer (``checked_between_layers``).
         ``oracle_latents`` [M, K, d]: mode ``oracle``'s ground-truth latents, one per thought in order.
-        ``engine``: decode in its batch (``planner.batching``) rather than alone; the output is the same."""
+        ``engine``: decode in its batch (``planner.batching``) rather than alone; the output is the same.
+        ``on_event(name, data)``: called on the decoding thread as the trace grows (``_Run._emit``)."""
         check = functools.partial(check_deadline, deadline, cancelled)
-        run = _Run(self, batch, settings, check, oracle_latents, engine)
+        run = _Run(self, batch, settings, check, oracle_latents, engine, on_event)
         try:
             return run.run()
         finally:
@@ -504,8 +506,11 @@ class _Run:
     """One request's decoding: sampling, the mode policy, the reasoning budget and the step tracking."""
 
     def __init__(self, decoder: Decoder, batch, settings: DecodeSettings, check: Callable[[], None],
-                 oracle_latents: Optional[torch.Tensor] = None, engine: Optional["BatchEngine"] = None):
+                 oracle_latents: Optional[torch.Tensor] = None, engine: Optional["BatchEngine"] = None,
+                 on_event: Optional[Callable[[str, dict], None]] = None):
         self.d = decoder
+        self.on_event = on_event
+        self.emitted = 0  # chars of the trace the listener has been given
         self.settings = settings
         self.check = check  # raises once the request's deadline passed or it was cancelled
         self.mode = settings.mode if decoder.style == "apivot" else "never"
@@ -588,12 +593,30 @@ class _Run:
             self.ends.append(len(self.text))
         return hidden
 
+    def _emit_text(self) -> None:
+        """Give the listener the trace's new text as ``("trace", {"offset", "text"})``: from ``offset`` on the trace
+        now reads ``text``. An offset before the end of what was given means the runtime took text back (mode
+        ``always`` rewinding over a step marker to insert the step's visual thought). Called once a token has been
+        handled (never between a marker's last token and its rewind), so what is taken back is only ever a step
+        marker still being written: the text before ``settled`` is final."""
+        if self.on_event is not None and len(self.text) > self.emitted:
+            self.on_event("trace", {"offset": self.emitted, "text": self.text[self.emitted :],
+                                    "settled": self._settled()})
+            self.emitted = len(self.text)
+
+    def _settled(self) -> int:
+        """Chars of the trace no rewind can reach: a rewind drops whole tokens from the one holding a step
+        marker's first char, so the end of the last token before a marker the trace may be writing."""
+        kept = bisect.bisect_right(self.ends, settled_length(self.text))  # tokens that end before it
+        return self.ends[kept - 1] if kept else 0
+
     def _truncate(self, n_tokens: int) -> None:
         """Drop generated tokens from index n_tokens on, in the cache and in the text."""
         self.seq.rewind(len(self.tokens) - n_tokens)
         del self.tokens[n_tokens:], self.pieces[n_tokens:], self.ends[n_tokens:]
         self.text = self.text[: self.ends[-1] if self.ends else 0]
         self.stream = DecodeStream(skip_special_tokens=False)
+        self.emitted = min(self.emitted, len(self.text))  # the next text given starts where the trace now ends
 
     def _visual_thought(self, *, forced: bool, prefix: Sequence[int] = ()) -> None:
         prefix = list(prefix)
@@ -615,6 +638,11 @@ class _Run:
         self.visual_thoughts.append(VisualThought(start, self.step or None, forced, latent.float().cpu(),
                                                   oracle=oracle is not None))
         self.step_has_vt = True
+        if self.on_event is not None:
+            self._emit_text()  # the thought's text first, so that its offset is in the trace the listener has
+            self.on_event("visual_thought", {"index": len(self.visual_thoughts) - 1, "step": self.step or None,
+                                             "forced": forced, "oracle": oracle is not None,
+                                             "offset": self.ends[start - 1] if start else 0})
 
     def _give_step_its_visual_thought(self) -> bool:
         """Insert the open step's visual thought (after a space, as reference traces write it, when that fits
@@ -658,9 +686,10 @@ class _Run:
             if not self._fits(1):
                 self.finish = "length"
             elif self.in_reasoning and self._budget_spent():
-                continue
+                pass
             else:
                 self._next_token()
+            self._emit_text()
         return DecodeOutput(
             text=self.text,
             token_ids=list(self.tokens),

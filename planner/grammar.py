@@ -30,6 +30,8 @@ COORD_MIN, COORD_MAX = 0.0, 1000.0
 
 VT_SPAN = re.compile(re.escape(VT_START) + r"(?:" + re.escape(VT_PAD) + r")*" + re.escape(VT_END))
 STEP_MARK = re.compile(r"Step\s+(\d+)\s*:", re.IGNORECASE)
+# The unfinished beginnings of a step marker at the end of a text ("S", "Ste", "Step 1", "Step 12 ").
+_STEP_MARK_BEGUN = re.compile(r"S(?:t(?:e(?:p(?:\s+(?:\d+\s*)?)?)?)?)?\Z", re.IGNORECASE)
 _ANSWER_LINE = re.compile(r"^[ \t*#]*answer[ \t*]*:[ \t*]*", re.IGNORECASE | re.MULTILINE)
 _BULLET = re.compile(r"^(?:[-*\u2022]\s*|\d+\s*[.)]\s*)")
 _CALL = re.compile(r"^(?P<op>[A-Za-z_]\w*)\s*\((?P<args>.*)\)\s*[;.,]?$", re.DOTALL)
@@ -207,3 +209,11 @@ def render_trace(steps: Sequence[ReferenceStep], plan: Sequence[Action], *, styl
         return f"{THINK_OPEN}{' '.join(parts)}{THINK_CLOSE}{ANSWER_OPEN}\n{lines}\n{ANSWER_CLOSE}"
     reasoning = "\n".join(f"Step {i}: {step.text.strip()}" for i, step in enumerate(steps, start=1))
     return f"{reasoning}\nAnswer:\n{lines}"
+
+
+def settled_length(text: str) -> int:
+    """How much of a trace being decoded is final: all of it but a step marker it may still be writing. The
+    runtime takes text back only over a step marker (mode ``always``, planner.decoding), so a stream that cannot
+    take text back (OpenAI's chunks) sends up to here."""
+    begun = _STEP_MARK_BEGUN.search(text)
+    return begun.start() if begun else len(text)

@@ -10,7 +10,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional
 
 from PIL import Image
 
@@ -94,8 +94,12 @@ class Planner(ABC):
         deadline: Optional[float] = None,
         cancelled: Optional[threading.Event] = None,
         oracle_images: Optional[list[Image.Image]] = None,
+        on_event: Optional[Callable[[str, dict], None]] = None,
     ) -> PlanResult:
         """Plan for one observation. Must be deterministic for a given request and seed. ``deadline`` (monotonic
         seconds) and ``cancelled`` are checked with ``check_deadline`` between units of work.
 
-        ``oracle_images``: mode ``oracle``'s decoded future images (only model planners take that mode)."""
+        ``oracle_images``: mode ``oracle``'s decoded future images (only model planners take that mode).
+        ``on_event(name, data)``: a planner that writes its trace token by token calls it, on its own thread, as the
+        trace grows (``planner.decoding``: ``trace`` and ``visual_thought`` events; a streamed /plan sends them on);
+        one that plans in one piece may ignore it."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 from PIL import Image
@@ -150,6 +150,7 @@ class ModelPlanner(Planner):
         deadline: Optional[float] = None,
         cancelled: Optional[threading.Event] = None,
         oracle_images: Optional[list[Image.Image]] = None,
+        on_event: Optional[Callable[[str, dict], None]] = None,
     ) -> PlanResult:
         started = time.perf_counter()
         with self._encode_lock:
@@ -164,7 +165,7 @@ class ModelPlanner(Planner):
         oracle_latents = self.oracle_latents(oracle_images) if request.mode == "oracle" else None
         preprocess_ms = (time.perf_counter() - started) * 1e3
         out = self.decoder.decode(batch, settings_for(request), deadline=deadline, cancelled=cancelled,
-                                  oracle_latents=oracle_latents, engine=self.engine)
+                                  oracle_latents=oracle_latents, engine=self.engine, on_event=on_event)
         return self._result(request, out, preprocess_ms)
 
     def oracle_latents(self, images: Optional[list[Image.Image]]) -> torch.Tensor:

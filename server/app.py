@@ -24,6 +24,7 @@ from .guard import OPEN_PATHS, Guard, disconnected, request_state
 from .metrics import ServiceMetrics
 from .openai_compat import router as openai_router
 from .service import PlannerService
+from .streaming import STREAM_RESPONSE, open_plan_stream, plan_events
 
 VERSIONED_PACKAGES = ("apivot", "apivot-client", "torch", "transformers", "peft", "fastapi", "uvicorn", "pydantic")
 
@@ -121,7 +122,7 @@ def create_app(config: Optional[ServerConfig] = None) -> FastAPI:
     @app.post(
         "/plan",
         response_model=PlanResponse,
-        responses=error_responses(400, 401, 404, 408, 413, 415, 422, 503, 504),
+        responses={**error_responses(400, 401, 404, 408, 413, 415, 422, 503, 504), **STREAM_RESPONSE},
         dependencies=[Depends(require_json)],
         tags=["plan"],
     )
@@ -131,6 +132,10 @@ def create_app(config: Optional[ServerConfig] = None) -> FastAPI:
         if body.request_id is not None:
             state["request_id"] = body.request_id
         state["planner"] = body.planner or (service.default_planner if service.workers else None)
+        if body.stream:
+            events = await open_plan_stream(service, body, state["request_id"],
+                                            functools.partial(disconnected, request.receive))
+            return plan_events(events)
         return await service.plan(body, state["request_id"], functools.partial(disconnected, request.receive))
 
     app.include_router(openai_router)

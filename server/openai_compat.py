@@ -15,11 +15,12 @@ from typing import Literal, Optional, Union
 from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from apivot_client.models import Mode, PlanRequest, StrictBool, StrictFloat, StrictInt
+from apivot_client.models import Mode, PlanRequest, PlanResponse, StrictBool, StrictFloat, StrictInt
 from planner.prompts import PromptParseError, parse_prompt
 
 from .errors import ApiError, error_responses, require_json, validation_error
 from .guard import disconnected, request_state
+from .streaming import chat_chunks, open_plan_stream
 
 router = APIRouter(prefix="/v1", tags=["openai"])
 
@@ -46,6 +47,10 @@ class ChatMessage(_Lenient):
     content: Union[str, list[ContentPart], None] = None
 
 
+class StreamOptions(_Lenient):
+    include_usage: StrictBool = False
+
+
 class ChatCompletionRequest(_Lenient):
     model: str = Field(..., min_length=1, max_length=128)
     messages: list[ChatMessage] = Field(..., min_length=1, max_length=64)
@@ -55,7 +60,8 @@ class ChatCompletionRequest(_Lenient):
     max_completion_tokens: Optional[StrictInt] = Field(None, ge=1, le=8192)
     seed: Optional[StrictInt] = Field(None, ge=0, le=2**63 - 1)
     n: StrictInt = 1
-    stream: StrictBool = False
+    stream: StrictBool = False  # true: OpenAI's chat.completion.chunk events (server.streaming.chat_chunks)
+    stream_options: Optional[StreamOptions] = None
     # APIVOT extensions, sent with the openai client's extra_body=
     mode: Optional[Mode] = None
     max_reasoning_tokens: Optional[StrictInt] = Field(None, ge=1, le=8192)
@@ -170,8 +176,6 @@ async def list_models(request: Request) -> ModelList:
 )
 async def chat_completions(body: ChatCompletionRequest, request: Request) -> ChatCompletion:
     """One planner call in OpenAI's chat shape: `model` names the planner, the message holds the seed's prompt."""
-    if body.stream:
-        raise ApiError(400, "unsupported_feature", "streaming is not supported; send stream=false", field="stream")
     if body.n != 1:
         raise ApiError(400, "unsupported_feature", "only n=1 is supported", field="n")
     service = request.app.state.service
@@ -194,17 +198,27 @@ async def chat_completions(body: ChatCompletionRequest, request: Request) -> Cha
     except ValidationError as exc:
         error = validation_error(exc.errors())
         raise ApiError(422, error.code, f"from the prompt: {error.message}", field=error.field) from None
-    plan = await service.plan(plan_request, state["request_id"], functools.partial(disconnected, request.receive))
+    watch = functools.partial(disconnected, request.receive)
+    if body.stream:
+        events = await open_plan_stream(service, plan_request, state["request_id"], watch)
+        include_usage = bool(body.stream_options and body.stream_options.include_usage)
+        return chat_chunks(events, completion_id=f"chatcmpl-{state['request_id']}", model=body.model,
+                           include_usage=include_usage, usage_of=lambda plan: _usage(plan).model_dump())
+    plan = await service.plan(plan_request, state["request_id"], watch)
     return ChatCompletion(
         id=f"chatcmpl-{plan.id}",
         created=int(time.time()),
         model=plan.planner,
         system_fingerprint=plan.checkpoint.hash,
         choices=[Choice(message=AssistantMessage(content=plan.trace), finish_reason=plan.finish_reason)],
-        usage=ChatUsage(
-            prompt_tokens=plan.usage.prompt_tokens,
-            completion_tokens=plan.usage.completion_tokens,
-            total_tokens=plan.usage.prompt_tokens + plan.usage.completion_tokens,
-            completion_tokens_details=CompletionTokensDetails(reasoning_tokens=plan.usage.reasoning_tokens),
-        ),
+        usage=_usage(plan),
+    )
+
+
+def _usage(plan: PlanResponse) -> ChatUsage:
+    return ChatUsage(
+        prompt_tokens=plan.usage.prompt_tokens,
+        completion_tokens=plan.usage.completion_tokens,
+        total_tokens=plan.usage.prompt_tokens + plan.usage.completion_tokens,
+        completion_tokens_details=CompletionTokensDetails(reasoning_tokens=plan.usage.reasoning_tokens),
     )

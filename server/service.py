@@ -211,9 +211,17 @@ class PlannerService:
         return worker
 
     async def plan(
-        self, request: PlanRequest, plan_id: str, disconnected: Callable[[], Awaitable[None]]
+        self,
+        request: PlanRequest,
+        plan_id: str,
+        disconnected: Callable[[], Awaitable[None]],
+        *,
+        on_start: Optional[Callable[[], None]] = None,
+        on_event: Optional[Callable[[str, dict], None]] = None,
     ) -> PlanResponse:
-        """One plan call. ``disconnected``: returns once the caller's connection is gone."""
+        """One plan call. ``disconnected``: returns once the caller's connection is gone. ``on_start``: called once
+        the call is admitted and its images decoded, as it goes to the planner (a stream begins there: what fails
+        before is an HTTP error); ``on_event``: the planner's trace events, called on the planner's thread."""
         arrival = time.perf_counter()
         call = _Call(deadline=time.monotonic() + self.config.request_timeout_s)
         worker = self.worker(request.planner)
@@ -240,8 +248,11 @@ class PlannerService:
                 started = time.perf_counter()
                 check_deadline(call.deadline, call.cancelled)  # given up on while it waited: the worker moves on
                 result = worker.planner.plan(request, image, deadline=call.deadline, cancelled=call.cancelled,
-                                             oracle_images=oracle_images)
+                                             oracle_images=oracle_images, on_event=on_event)
                 return _Done(started, result)
+
+            if on_start is not None:
+                on_start()
 
             try:
                 done = await self._until_given_up(asyncio.wrap_future(worker.submit(job)), call, watchers)

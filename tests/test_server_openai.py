@@ -80,8 +80,6 @@ def test_errors_arrive_as_the_openai_clients_own_exceptions(server, client):
         client.chat.completions.create(model="random", messages=[{"role": "user", "content": _prompt()}])
     with pytest.raises(openai.BadRequestError, match="data: URL"):
         client.chat.completions.create(model="random", messages=_messages(_prompt(), "https://example.com/a.png"))
-    with pytest.raises(openai.BadRequestError, match="stream"):
-        client.chat.completions.create(model="random", messages=_messages(_prompt()), stream=True)
     with pytest.raises(openai.BadRequestError, match="not valid base64"):
         client.chat.completions.create(model="random", messages=_messages(_prompt(), "data:image/png;base64,@@"))
     with pytest.raises(openai.AuthenticationError):

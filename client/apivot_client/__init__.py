@@ -32,9 +32,12 @@ from .models import (
     PlanResponse,
     ReadyResponse,
     SceneObject,
+    StreamError,
     Timing,
+    TraceDelta,
     TraceStep,
     Usage,
+    VisualThoughtEvent,
 )
 
 __all__ = [
@@ -69,7 +72,10 @@ __all__ = [
     "PlanResponse",
     "ReadyResponse",
     "SceneObject",
+    "StreamError",
     "Timing",
+    "TraceDelta",
     "TraceStep",
     "Usage",
+    "VisualThoughtEvent",
 ]

@@ -9,6 +9,10 @@ Requests are validated here with the same models the server uses, so a typo fail
 when it sends one (in full: waiting less only earns another 503), else after an exponential backoff capped at
 ``max_backoff_s``; a Retry-After over ``max_retry_after_s`` is not waited for, the error is raised at once. Any other
 error status raises the typed error of ``apivot_client.errors``.
+
+``plan_stream`` / ``send_stream`` ask for the answer as server-sent events and yield ``TraceDelta`` and
+``VisualThoughtEvent`` while the planner decodes, then the ``PlanResponse``; a 503 before the stream begins is
+retried as above, an ``error`` event raises the typed error of its status.
 """
 
 from __future__ import annotations
@@ -19,16 +23,30 @@ import email.utils
 import io
 import os
 import time
-from typing import Any, Mapping, Optional, Sequence, Union
+from typing import Any, AsyncIterator, Iterator, Mapping, Optional, Sequence, Union
 
 import httpx
+from httpx_sse import EventSource, ServerSentEvent
 from pydantic import ValidationError
 
 from .errors import PlannerConnectionError, ServiceUnavailableError, error_class
-from .models import ErrorBody, PlannersResponse, PlanRequest, PlanResponse, ReadyResponse, SceneObject
+from .models import (
+    ErrorBody,
+    PlannersResponse,
+    PlanRequest,
+    PlanResponse,
+    ReadyResponse,
+    SceneObject,
+    StreamError,
+    TraceDelta,
+    VisualThoughtEvent,
+)
 
 API_KEY_ENV = "APIVOT_API_KEY"
 DEFAULT_TIMEOUT_S = 150.0  # above the server's default request timeout (120 s), so its 504 arrives first
+
+StreamEvent = Union[TraceDelta, VisualThoughtEvent, PlanResponse]
+_STREAM_EVENTS = {"trace": TraceDelta, "visual_thought": VisualThoughtEvent, "plan": PlanResponse}
 
 ObjectsArg = Union[Mapping[str, Sequence[float]], Sequence[Union[SceneObject, Mapping[str, Any]]]]
 
@@ -96,6 +114,25 @@ def _raise_for_status(response: httpx.Response) -> None:
     )
 
 
+def _stream_event(sse: ServerSentEvent) -> StreamEvent:
+    """One event of a streamed /plan as its model; an ``error`` event raises its status's typed error."""
+    if sse.event == "error":
+        failure = StreamError.model_validate_json(sse.data)
+        detail = failure.error
+        raise error_class(failure.status)(failure.status, detail.code, detail.message, detail.field)
+    model = _STREAM_EVENTS.get(sse.event)
+    if model is None:
+        raise PlannerConnectionError(f"unexpected event {sse.event!r} in a streamed /plan")
+    return model.model_validate_json(sse.data)
+
+
+def _stream_body(request: PlanRequest) -> str:
+    return request.model_copy(update={"stream": True}).model_dump_json(exclude_unset=True)
+
+
+_JSON = {"Content-Type": "application/json"}
+
+
 class _ClientBase:
     """What the two twins share: settings, auth header, the retry schedule. Only the I/O differs."""
 
@@ -135,6 +172,17 @@ class _ClientBase:
             return None
         return max(backoff, error.retry_after)
 
+    def _delay_before_retry(self, attempt: int, response: httpx.Response) -> float:
+        """An error answer's typed error, raised, unless it is a 503 to retry: then the seconds to wait first."""
+        try:
+            _raise_for_status(response)
+        except ServiceUnavailableError as error:
+            delay = self._retry_delay(attempt, error)
+            if delay is None:
+                raise
+            return delay
+        raise AssertionError("not an error answer")  # callers pass error answers only
+
     def _connection_error(self, method: str, path: str, exc: Exception) -> PlannerConnectionError:
         return PlannerConnectionError(f"{method} {self.base_url}{path}: {exc!r}")
 
@@ -166,6 +214,27 @@ class PlannerClient(_ClientBase):
         response = self._send("POST", "/plan", content=request.model_dump_json(exclude_unset=True),
                               headers={"Content-Type": "application/json"})
         return PlanResponse.model_validate_json(response.content)
+
+    def plan_stream(self, image: Any, goal: str, objects: ObjectsArg, **options: Any) -> Iterator[StreamEvent]:
+        """``plan`` as a stream: ``TraceDelta`` and ``VisualThoughtEvent`` as the planner decodes, the
+        ``PlanResponse`` last."""
+        return self.send_stream(build_request(image, goal, objects, **options))
+
+    def send_stream(self, request: PlanRequest) -> Iterator[StreamEvent]:
+        attempt = 0
+        while True:
+            try:
+                with self._http.stream("POST", "/plan", content=_stream_body(request), headers=_JSON) as response:
+                    if response.is_success:
+                        for sse in EventSource(response).iter_sse():
+                            yield _stream_event(sse)
+                        return
+                    response.read()
+                    delay = self._delay_before_retry(attempt, response)
+            except httpx.TransportError as exc:
+                raise self._connection_error("POST", "/plan", exc) from exc
+            time.sleep(delay)
+            attempt += 1
 
     def planners(self) -> PlannersResponse:
         return PlannersResponse.model_validate_json(self._send("GET", "/planners").content)
@@ -241,6 +310,26 @@ class AsyncPlannerClient(_ClientBase):
         response = await self._send("POST", "/plan", content=request.model_dump_json(exclude_unset=True),
                                     headers={"Content-Type": "application/json"})
         return PlanResponse.model_validate_json(response.content)
+
+    async def plan_stream(self, image: Any, goal: str, objects: ObjectsArg, **options: Any) -> AsyncIterator[StreamEvent]:
+        async for event in self.send_stream(build_request(image, goal, objects, **options)):
+            yield event
+
+    async def send_stream(self, request: PlanRequest) -> AsyncIterator[StreamEvent]:
+        attempt = 0
+        while True:
+            try:
+                async with self._http.stream("POST", "/plan", content=_stream_body(request), headers=_JSON) as response:
+                    if response.is_success:
+                        async for sse in EventSource(response).aiter_sse():
+                            yield _stream_event(sse)
+                        return
+                    await response.aread()
+                    delay = self._delay_before_retry(attempt, response)
+            except httpx.TransportError as exc:
+                raise self._connection_error("POST", "/plan", exc) from exc
+            await asyncio.sleep(delay)
+            attempt += 1
 
     async def planners(self) -> PlannersResponse:
         return PlannersResponse.model_validate_json((await self._send("GET", "/planners")).content)

@@ -79,6 +79,11 @@ class PlanRequest(_Request):
     episode_id: Optional[str] = Field(None, min_length=1, max_length=128)
     step: Optional[StrictInt] = Field(None, ge=0, le=1_000_000)
     return_latents: StrictBool = False
+    stream: StrictBool = Field(
+        False,
+        description="Answer as server-sent events (text/event-stream): `trace` deltas and a `visual_thought` marker "
+        "per thought while the planner decodes, then `plan` (the response object) or `error`.",
+    )
     oracle_images: Optional[list[Annotated[str, StringConstraints(min_length=1)]]] = Field(
         None,
         min_length=1,
@@ -229,4 +234,35 @@ class ErrorDetail(_Response):
 
 
 class ErrorBody(_Response):
+    error: ErrorDetail
+
+
+# -- the events of a streamed /plan (`"stream": true`) ------------------------------------------------------------
+
+
+class TraceDelta(_Response):
+    """Event ``trace``: from char ``offset`` on, the trace now reads ``text``. An offset before the end of the trace
+    received so far means the planner took text back (mode ``always`` rewinding over a step marker to give the
+    step its visual thought): keep ``trace[:offset] + text``. Only a step marker still being written is ever taken
+    back, so the trace before ``settled`` is final (what a display, or an append-only stream, can show)."""
+
+    offset: int
+    text: str
+    settled: int  # the trace before this char is final: what a later event may take back starts at or after it
+
+
+class VisualThoughtEvent(_Response):
+    """Event ``visual_thought``: the i-th visual thought was decoded; it starts at char ``offset`` of the trace."""
+
+    index: int
+    step: Optional[int] = None
+    forced: bool = False  # inserted by the runtime (modes always and oracle), not sampled
+    oracle: bool = False  # its pads took a ground-truth latent
+    offset: int
+
+
+class StreamError(_Response):
+    """Event ``error``: the call failed after its stream began; ``status`` is the HTTP status it would have had."""
+
+    status: int
     error: ErrorDetail

@@ -27,7 +27,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 from PIL import Image
 
@@ -201,6 +201,7 @@ class FastDownwardPlanner(Planner):
         deadline: Optional[float] = None,
         cancelled: Optional[threading.Event] = None,
         oracle_images: Optional[list[Image.Image]] = None,
+        on_event: Optional[Callable[[str, dict], None]] = None,
     ) -> PlanResult:
         check_deadline(deadline, cancelled)
         started = time.perf_counter()

@@ -15,7 +15,7 @@ import random
 import threading
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 from PIL import Image
 
@@ -61,6 +61,7 @@ class RandomPlanner(Planner):
         deadline: Optional[float] = None,
         cancelled: Optional[threading.Event] = None,
         oracle_images: Optional[list[Image.Image]] = None,
+        on_event: Optional[Callable[[str, dict], None]] = None,
     ) -> PlanResult:
         check_deadline(deadline, cancelled)
         started = time.perf_counter()
