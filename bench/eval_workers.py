@@ -1,0 +1,57 @@
+"""Closed-loop episodes per minute against one batching /plan server: 1 harness worker against N, same run.
+
+    python bench/eval_workers.py [--episodes 50] [--workers 8] [--max-batch-size 8] [--checkpoint checkpoints/apivot-tiny]
+
+Starts one server on loopback (one torch thread, ``--max-batch-size``), runs the same ``--episodes``-episode
+containment/id evaluation with one harness worker (one call at a time: the baseline) and then with ``--workers``
+(their calls decode together in the server's batch), and checks that both runs executed the same actions. The last
+line is one JSON object: ``episodes_per_min_1_worker``, ``episodes_per_min_n_workers``, ``workers_n_vs_1`` (target
+>= 3 at 8 workers), ``identical_episodes``. The workers' simulators share the machine's cores with the server: on a
+machine with few cores the ratio measures the cores; say how many there were.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from eval_scaling import ROOT, executed, start_server, timed_run, wait_ready
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "apivot-tiny")
+    parser.add_argument("--suite", default="containment/id")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--workers", type=int, default=8, help="Harness worker processes of the second run.")
+    parser.add_argument("--max-batch-size", type=int, default=8)
+    parser.add_argument("--max-steps", type=int, default=4, help="Planner calls per episode at most.")
+    parser.add_argument("--max-new-tokens", type=int, default=256)
+    args = parser.parse_args()
+
+    process, url = start_server(args.checkpoint, "--max-batch-size", str(args.max_batch_size))
+    try:
+        wait_ready(process, url)
+        with tempfile.TemporaryDirectory() as tmp:
+            one_s = timed_run((url,), Path(tmp) / "one", argparse.Namespace(**{**vars(args), "workers": 1}))
+            many_s = timed_run((url,), Path(tmp) / "many", args)
+            identical = executed(Path(tmp) / "one") == executed(Path(tmp) / "many")
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+    one, many = args.episodes / one_s * 60, args.episodes / many_s * 60
+    print(f"1 worker: {one:.2f} episodes/min; {args.workers} workers: {many:.2f} ({many / one:.2f}x); "
+          f"same episodes: {identical}; {os.cpu_count()} cores")
+    print(json.dumps({
+        "episodes": args.episodes, "workers": args.workers, "max_batch_size": args.max_batch_size,
+        "cpu_count": os.cpu_count(), "episodes_per_min_1_worker": round(one, 3),
+        "episodes_per_min_n_workers": round(many, 3), "workers_n_vs_1": round(many / one, 3),
+        "identical_episodes": identical,
+    }))
+
+
+if __name__ == "__main__":
+    main()
