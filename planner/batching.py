@@ -3,10 +3,11 @@
 Each request keeps its own policy (``planner.decoding._Run``: mode, budgets, sampling, grammar tracking) on its own
 thread, and its own prefill (the image, M-RoPE grid positions, DeepStack: the model's forward, batch 1). What it
 shares is every later forward: its ``BatchedSequence`` hands each feed (a token, a visual thought's K + 2 tokens,
-the close of the reasoning section) to the ``BatchEngine``, whose thread waits until every sequence in the batch has
-handed in its next feed, runs them as one forward over one KV cache, and hands each its hidden states and logits.
-A request joins at the first step after its prefill and leaves the moment it returns (finished, past its deadline,
-cancelled): its thread stops handing in feeds, so nothing else is needed for cancellation.
+the close of the reasoning section) to the ``BatchEngine`` and waits; the sequence that hands in last runs them all
+as one forward over one KV cache, on its own thread, and hands each its hidden states and logits (no engine thread:
+a batch of one decodes with no hand-off). A request joins at the first step after its prefill and leaves the moment
+it returns (finished, past its deadline, cancelled): it stops handing in feeds, so nothing else is needed for
+cancellation; if the others were all waiting on it, one of them runs the step.
 
 The cache (``BatchedCache``): keys and values of all rows in one tensor per layer, [B, H_kv, S, h], with one write
 pointer ``end`` shared by the rows: a step writes its n positions at slots [end, end + n) of every row and moves
@@ -46,7 +47,7 @@ import torch
 log = logging.getLogger(__name__)
 
 # Room a layout leaves after the longest row, so that a few hundred steps pass before the next one.
-_ALLOTMENT = 256
+ALLOTMENT = 256
 
 
 class BatchedCache:
@@ -130,18 +131,19 @@ class BatchedSequence:
 
 
 class BatchEngine:
-    """The batch of one planner: a thread that runs a step once every open sequence has handed in its feed."""
+    """The batch of one planner: a step runs once every open sequence has handed in its feed."""
 
-    def __init__(self, decoder, max_batch_size: int):
+    def __init__(self, decoder, max_batch_size: int, *, allotment: int = ALLOTMENT):
         if max_batch_size < 1:
             raise ValueError(f"max_batch_size must be >= 1, got {max_batch_size}")
         self.decoder = decoder
         self.max_batch_size = max_batch_size
+        self.allotment = allotment
         self.pad_id = decoder.vt.pad
         bundle = decoder.bundle
         self.device, self.dtype = bundle.device, bundle.dtype
         self.text_config = decoder.model.config.text_config
-        self.cache = BatchedCache(self.text_config, max_batch_size, _ALLOTMENT, self.device, self.dtype)
+        self.cache = BatchedCache(self.text_config, max_batch_size, allotment, self.device, self.dtype)
         self.filled = torch.zeros(max_batch_size, self.cache.slots, dtype=torch.bool, device=self.device)  # [B, S]
         self.end = 0  # the shared write pointer
         # Each row's rotary embeddings by generated position, copied from its sequence's own at admission: [B, C, h].
@@ -154,8 +156,6 @@ class BatchEngine:
         self.split_steps = 0  # steps whose feeds differed in length (two forwards)
         self._cond = threading.Condition()
         self._closed = False
-        self._thread = threading.Thread(target=self._loop, name="batch-engine", daemon=True)
-        self._thread.start()
 
     # ---- the requests' side (their threads) ----------------------------------------------------------------------
     def open(self, prefilled) -> BatchedSequence:
@@ -170,20 +170,24 @@ class BatchEngine:
         return sequence
 
     def run_step(self, sequence: BatchedSequence, feed: _Feed) -> tuple:
+        """Hand in a feed and wait for its result. The last member to hand in runs the step, on its own thread (a
+        batch of one runs its steps as it would alone, with no hand-off to another thread)."""
         with self._cond:
             if sequence.closed:
                 raise RuntimeError("this sequence left the batch")
             sequence.pending, sequence.result = feed, None
-            self._cond.notify_all()
             while sequence.result is None:
-                self._cond.wait()
+                if all(m.pending for m in self.members):
+                    self._run_step()
+                else:
+                    self._cond.wait()
             result, sequence.result = sequence.result, None
         if isinstance(result, BaseException):
             raise RuntimeError(f"the batched step failed: {result}") from result
         return result
 
     def unfill(self, sequence: BatchedSequence, n: int) -> None:
-        with self._cond:  # the engine's thread reads ``filled`` only while every member waits, this one included
+        with self._cond:  # a step reads ``filled`` only while every member waits, this one included
             dropped, sequence.slots[-n:] = sequence.slots[-n:], []
             if sequence.row is not None:
                 self.filled[sequence.row, dropped] = False
@@ -200,32 +204,23 @@ class BatchEngine:
                 self.free_rows.sort()
                 sequence.row = None
             sequence.prompt_kv = []
-            self._cond.notify_all()  # the others may all be waiting on this one
+            self._cond.notify_all()  # the others may all be waiting on this one: one of them runs the step
 
     def close(self) -> None:
         with self._cond:
             self._closed = True
-            self._cond.notify_all()
-        self._thread.join(timeout=5)
 
-    # ---- the engine's thread -------------------------------------------------------------------------------------
-    def _loop(self) -> None:
-        with torch.inference_mode():
-            while True:
-                with self._cond:
-                    while not self._closed and not (self.members and all(m.pending for m in self.members)):
-                        self._cond.wait()
-                    if self._closed:
-                        return
-                    members = list(self.members)
-                    try:
-                        results = self._step(members)
-                    except Exception as exc:  # every member's request fails with it; the engine goes on
-                        log.exception("batched step failed")
-                        results = [exc] * len(members)
-                    for member, result in zip(members, results):
-                        member.pending, member.result = None, result
-                    self._cond.notify_all()
+    # ---- the step (on the thread of the member that handed in last, holding the lock) ------------------------------
+    def _run_step(self) -> None:
+        members = list(self.members)
+        try:
+            results = self._step(members)
+        except Exception as exc:  # every member's request fails with it; the batch goes on
+            log.exception("batched step failed")
+            results = [exc] * len(members)
+        for member, result in zip(members, results):
+            member.pending, member.result = None, result
+        self._cond.notify_all()
 
     def _step(self, members: list[BatchedSequence]) -> list[tuple]:
         """Every member's pending feed, at slots [end, end + n_b) of its row; returns (hidden [n_b, d], logits [V])
@@ -315,7 +310,7 @@ class BatchEngine:
                 self._admit(m, self.end)
             return
         longest = max([len(m.slots) for m in members if m.row is not None] + [longest_prompt])
-        self._layout(members, end=longest, slots=2 * (longest + n) + _ALLOTMENT)
+        self._layout(members, end=longest, slots=2 * (longest + n) + self.allotment)
         for m in joining:
             self._admit(m, self.end)
 

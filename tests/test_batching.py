@@ -18,6 +18,7 @@ import torch
 from PIL import Image
 
 from apivot_client.models import PlanRequest, PlanResponse
+from planner.batching import ALLOTMENT, BatchEngine
 from planner.interface import Cancelled, DeadlineExceeded
 from planner.latent import decode_latent
 from planner.registry import load_planner
@@ -90,9 +91,11 @@ def projected(tmp_path_factory):
     return load_planner(folder)
 
 
-def _batched(planner: ModelPlanner, size: int) -> ModelPlanner:
-    """The same loaded weights behind a batch of ``size``."""
-    return ModelPlanner(planner.name, planner.checkpoint_dir, planner.manifest, planner.bundle, max_batch_size=size)
+def _batched(planner: ModelPlanner, size: int, allotment: int = ALLOTMENT) -> ModelPlanner:
+    """The same loaded weights behind a batch of ``size``; a small ``allotment`` lays the cache out again often."""
+    batched = ModelPlanner(planner.name, planner.checkpoint_dir, planner.manifest, planner.bundle, max_batch_size=size)
+    batched.engine = BatchEngine(planner.decoder, size, allotment=allotment)
+    return batched
 
 
 @pytest.mark.parametrize("feedback", ["none", "projected"])
@@ -100,7 +103,7 @@ def test_greedy_traces_of_eight_concurrent_mixed_requests_equal_each_alone(feedb
     planner = solo if feedback == "none" else projected
     calls = _mixed_requests()
     alone = [planner.plan(request, image) for request, image in calls]
-    batched = _batched(planner, 8)
+    batched = _batched(planner, 8, allotment=16)
     try:
         together = _together(batched, calls)
         engine = batched.engine
