@@ -48,7 +48,9 @@ sys.path.insert(0, str(ROOT / "client"))
 from plan_latency import CONSTRAINTS, GOAL, OBJECTS, observation  # noqa: E402
 
 from apivot_client.models import PlanRequest, SceneObject  # noqa: E402
-from planner.decoding import CachedSequence, DecodeSettings, Decoder  # noqa: E402
+from planner.decoding import Decoder  # noqa: E402
+from planner.policy import DecodeSettings  # noqa: E402
+from planner.sequence import CachedSequence  # noqa: E402
 from planner.grammar import ReferenceStep, render_trace  # noqa: E402
 from planner.random_base import QWEN3_VL_8B, write_random_checkpoint  # noqa: E402
 from planner.runtime import ModelPlanner  # noqa: E402

@@ -49,7 +49,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from apivot_client.models import SceneObject  # noqa: E402
-from planner.decoding import CachedSequence, DecodeSettings, Decoder  # noqa: E402
+from planner.decoding import Decoder  # noqa: E402
+from planner.policy import DecodeSettings  # noqa: E402
+from planner.sequence import CachedSequence  # noqa: E402
 from planner.modeling import load_planner_model  # noqa: E402
 from planner.prompts import build_prompt  # noqa: E402
 

@@ -2,7 +2,7 @@
 
     python bench/prefill_deadline.py [--layers 8] [--constraints 32] [--deadline-s 0.5]
 
-The prefill is one forward of the model; ``planner.decoding.checked_between_layers`` checks the deadline before each
+The prefill is one forward of the model; ``planner.sequence.checked_between_layers`` checks the deadline before each
 vision block and decoder layer, so a stop costs at most one layer's share of it. Baseline in the same run: the
 whole prefill (what a request held its worker for before the hooks, the deadline being checked only before and
 after it). Builds an untrained tiny Qwen3-VL with ``--layers`` decoder layers in a temporary folder (about a second),

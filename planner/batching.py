@@ -1,6 +1,6 @@
 """In-flight batching: the requests a planner is decoding share one forward per step.
 
-Each request keeps its own policy (``planner.decoding._Run``: mode, budgets, sampling, grammar tracking) on its own
+Each request keeps its own policy (``planner.policy.DecodeRun``: mode, budgets, sampling, grammar tracking) on its own
 thread, and its own prefill (the image, M-RoPE grid positions, DeepStack: the model's forward, batch 1). What it
 shares is every later forward: its ``BatchedSequence`` hands each feed (a token, a visual thought's K + 2 tokens,
 the close of the reasoning section) to the ``BatchEngine`` and waits; the sequence that hands in last runs them all

@@ -17,7 +17,8 @@ from PIL import Image
 from apivot_client.models import PRIMITIVE_OPS, PlannerInfo, PlanRequest, SceneObject, Usage
 
 from .batching import BatchEngine
-from .decoding import DecodeOutput, DecodeSettings, Decoder
+from .decoding import Decoder
+from .policy import DecodeOutput, DecodeSettings
 from .errors import PlanRequestError, PromptTooLong
 from .grammar import parse_output
 from .interface import Planner, PlanResult, check_deadline

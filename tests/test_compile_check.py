@@ -10,7 +10,8 @@ import pytest
 import torch
 from PIL import Image
 
-from planner.decoding import STEP_RTOL, CachedSequence, Decoder, step_disagreement
+from planner.decoding import STEP_RTOL, Decoder, step_disagreement
+from planner.sequence import CachedSequence
 from planner.modeling import load_planner_model
 
 

@@ -35,7 +35,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from apivot_client.models import PlanRequest
-from planner.decoding import DecodeSettings
+from planner.policy import DecodeSettings
 from planner.random_base import QWEN3_VL_8B, write_random_checkpoint
 from planner.registry import load_planner
 from training.config import StageConfig, TrainConfig

@@ -13,7 +13,8 @@ import torch
 from PIL import Image
 
 from apivot_client.models import PlanRequest
-from planner.decoding import CachedSequence, DecodeSettings
+from planner.policy import DecodeSettings
+from planner.sequence import CachedSequence
 from planner.latent import encode_visual_targets
 from planner.registry import load_planner
 from training.collator import Collator, load_image, model_inputs

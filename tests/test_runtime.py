@@ -17,7 +17,8 @@ import torch
 from PIL import Image
 
 from apivot_client.models import Action, PlanRequest, SceneObject
-from planner.decoding import CachedSequence, Decoder
+from planner.decoding import Decoder
+from planner.sequence import CachedSequence
 from planner.grammar import VT_END, VT_PAD, VT_START, parse_output, visual_thought_span
 from planner.interface import DeadlineExceeded
 from planner.latent import decode_latent

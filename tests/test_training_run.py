@@ -17,7 +17,7 @@ import torch
 from safetensors.torch import load_file
 
 from apivot_client.models import PlanRequest
-from planner.decoding import CachedSequence
+from planner.sequence import CachedSequence
 from planner.manifest import Manifest, verify_hashes
 from planner.modeling import stop_token_ids
 from planner.registry import load_planner

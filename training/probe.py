@@ -23,7 +23,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-from planner.decoding import CachedSequence
+from planner.sequence import CachedSequence
 from planner.latent import encode_visual_targets
 
 from .collator import Collator, load_image
