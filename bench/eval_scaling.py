@@ -78,14 +78,20 @@ def executed(run: Path) -> list:
     return sorted((s.episode, s.step, s.executed_action, s.result) for s in read_steps(run))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def eval_arguments(doc: str, *, episodes: int, workers: int, workers_help: str) -> argparse.ArgumentParser:
+    """The options of a bench that times ``run_eval`` against servers it starts: the checkpoint and the run."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     parser.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "apivot-tiny")
     parser.add_argument("--suite", default="containment/id")
-    parser.add_argument("--episodes", type=int, default=30)
-    parser.add_argument("--workers", type=int, default=4, help="Harness worker processes (both runs).")
+    parser.add_argument("--episodes", type=int, default=episodes)
+    parser.add_argument("--workers", type=int, default=workers, help=workers_help)
     parser.add_argument("--max-steps", type=int, default=4, help="Planner calls per episode at most.")
     parser.add_argument("--max-new-tokens", type=int, default=256)
+    return parser
+
+
+def main() -> None:
+    parser = eval_arguments(__doc__, episodes=30, workers=4, workers_help="Harness worker processes (both runs).")
     args = parser.parse_args()
 
     servers = [start_server(args.checkpoint) for _ in range(2)]

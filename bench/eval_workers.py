@@ -18,18 +18,12 @@ import os
 import tempfile
 from pathlib import Path
 
-from eval_scaling import ROOT, executed, start_server, timed_run, wait_ready
+from eval_scaling import eval_arguments, executed, start_server, timed_run, wait_ready
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--checkpoint", type=Path, default=ROOT / "checkpoints" / "apivot-tiny")
-    parser.add_argument("--suite", default="containment/id")
-    parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--workers", type=int, default=8, help="Harness worker processes of the second run.")
+    parser = eval_arguments(__doc__, episodes=50, workers=8, workers_help="Harness worker processes of the second run.")
     parser.add_argument("--max-batch-size", type=int, default=8)
-    parser.add_argument("--max-steps", type=int, default=4, help="Planner calls per episode at most.")
-    parser.add_argument("--max-new-tokens", type=int, default=256)
     args = parser.parse_args()
 
     process, url = start_server(args.checkpoint, "--max-batch-size", str(args.max_batch_size))
