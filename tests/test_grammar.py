@@ -15,6 +15,7 @@ from planner.grammar import (
     parse_answer,
     parse_output,
     render_trace,
+    settled_length,
     visual_thought_span,
 )
 
@@ -319,3 +320,11 @@ def test_the_prompt_lists_the_signatures_of_the_offered_ops():
 def test_a_reference_visual_thought_has_sixteen_pads_unless_told():
     trace = render_trace([ReferenceStep("look", True)], [], style="apivot")
     assert trace.count("<|vt_pad|>") == 16 and visual_thought_span(16) in trace
+
+
+@pytest.mark.parametrize("text, settled", [
+    ("Pick it. Step 1", len("Pick it. ")), ("Pick it. Step 1:", len("Pick it. Step 1:")), ("a St", 2),
+    ("a step 12 ", 2), ("steps", 4), ("step by step.", 13), ("S", 0), ("", 0), ("done.", 5), ("Step\n3", 0),
+])
+def test_settled_length_holds_back_a_step_marker_being_written(text, settled):
+    assert settled_length(text) == settled

@@ -21,7 +21,6 @@ from apivot_client import (
     VisualThoughtEvent,
 )
 from apivot_client.models import ErrorBody
-from planner.grammar import settled_length
 from planner.prompts import build_prompt
 
 from test_server_common import RANDOM_CHECKPOINT, plan_body, serve
@@ -206,11 +205,3 @@ def test_openai_stream_error_after_it_began_raises_in_the_client(tiny_checkpoint
         with pytest.raises(openai.APIError, match="no plan within"):
             for _ in stream:
                 pass
-
-
-@pytest.mark.parametrize("text, settled", [
-    ("Pick it. Step 1", len("Pick it. ")), ("Pick it. Step 1:", len("Pick it. Step 1:")), ("a St", 2),
-    ("a step 12 ", 2), ("steps", 4), ("step by step.", 13), ("S", 0), ("", 0), ("done.", 5), ("Step\n3", 0),
-])
-def test_settled_length_holds_back_a_step_marker_being_written(text, settled):
-    assert settled_length(text) == settled
