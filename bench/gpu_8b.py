@@ -9,9 +9,9 @@ served and trained by the repository's own code, in one script (<= 8 minutes on 
    its ratio to the HBM roofline: (card bandwidth / bytes of the weights a decode step reads, i.e. the text
    decoder layers, final norm and lm_head; the embedding is a gather and the vision tower is not run).
 4. One visual thought (K + 2 tokens in one forward) / one decode step, through the same warm cache (median of 20).
-5. Batch 8 and 16 decode: a HOOK. The runtime decodes one request at a time; when ``Decoder`` grows a batching
-   engine (``decode_batch(batches, settings) -> list[DecodeOutput]``), ``batch_decode_tokens_per_s`` times it.
-   Until then the figures are null.
+5. Batch 1, 8 and 16 decode through the server's batching engine (planner.batching): that many requests on their
+   own threads, ``--tokens`` greedy tokens each, tokens/s over the wall time (prefills included) and the ratio of
+   8 and 16 to 1.
 6. One LoRA training step at sequence ``--train-seq`` (1,200): the 8B config's LoRA r 16 / alpha 32, trainable
    visual-thought rows, f_phi, gradient checkpointing, bf16 (``training.model.prepare_trainee``), the curriculum's
    loss (``CurriculumModel``: CE on trace and plan + 5 L_vis on two visual thoughts), AdamW; tokens/s and peak
@@ -35,6 +35,7 @@ import resource
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Optional
@@ -48,6 +49,7 @@ sys.path.insert(0, str(ROOT / "client"))
 from plan_latency import CONSTRAINTS, GOAL, OBJECTS, observation  # noqa: E402
 
 from apivot_client.models import PlanRequest, SceneObject  # noqa: E402
+from planner.batching import BatchEngine  # noqa: E402
 from planner.decoding import Decoder  # noqa: E402
 from planner.policy import DecodeSettings  # noqa: E402
 from planner.sequence import CachedSequence  # noqa: E402
@@ -111,16 +113,33 @@ def visual_thought_vs_step(decoder: Decoder, batch, repeats: int = 20) -> dict:
             "visual_thought_vs_step": round(thought / step, 3)}
 
 
-def batch_decode_tokens_per_s(decoder: Decoder, batch, batch_size: int, tokens: int) -> Optional[float]:
-    """HOOK for the batching engine: tokens/s of ``batch_size`` requests decoded together. planner.decoding has no
-    batching engine yet, so this is None; once ``Decoder.decode_batch(batches, settings)`` exists it is timed here."""
-    engine = getattr(decoder, "decode_batch", None)
-    if engine is None:
-        return None
+def batch_decode_tokens_per_s(decoder: Decoder, batch, batch_size: int, tokens: int) -> dict:
+    """``batch_size`` requests decoded together by the server's batching engine (planner.batching, in the model's
+    dtype), each exactly ``tokens`` greedy tokens from the same prompt: generated tokens/s of all of them over the
+    wall time from the first prefill to the last token (the prefills included, as a server's batch pays them), the
+    engine's steps and its rows per step. Each request runs on its own thread, as the server's workers do."""
     settings = DecodeSettings(mode="never", max_new_tokens=tokens, ignore_stops=True)
+    engine = BatchEngine(decoder, batch_size)
+    outputs: list = [None] * batch_size
+
+    def one(i: int) -> None:
+        outputs[i] = decoder.decode(batch, settings, engine=engine)
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(batch_size)]
+    synchronize(decoder.bundle.device)
     started = time.perf_counter()
-    outputs = engine([batch] * batch_size, settings)
-    return sum(len(o.token_ids) for o in outputs) / (time.perf_counter() - started)
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    synchronize(decoder.bundle.device)
+    wall = time.perf_counter() - started
+    engine.close()
+    if any(o is None for o in outputs):
+        raise RuntimeError("a batched request did not finish (its thread raised; see above)")
+    generated = sum(len(o.token_ids) for o in outputs)
+    return {"tokens_per_s": round(generated / wall, 2), "steps": engine.steps,
+            "rows_per_step": round(engine.fed / max(engine.steps, 1), 2)}
 
 
 def training_batch(processor, vt_ids, k: int, seq_len: int, d_e: int, device: torch.device, n_thoughts: int = 2):
@@ -269,8 +288,13 @@ def main() -> None:
     record(prompt_tokens=int(batch["input_ids"].shape[1]), decode_tokens=args.tokens,
            decode_tokens_per_s_eager=round(eager, 2), **{f"{key}_eager": v for key, v in thought.items()})
 
+    batch1 = batch_decode_tokens_per_s(decoder, batch, 1, args.tokens)  # the engine alone: the batches' baseline
+    record(batch1_decode_tokens_per_s=batch1["tokens_per_s"])
     for size in (8, 16):
-        record(**{f"batch{size}_decode_tokens_per_s": batch_decode_tokens_per_s(decoder, batch, size, args.tokens)})
+        figures_b = batch_decode_tokens_per_s(decoder, batch, size, args.tokens)
+        record(**{f"batch{size}_decode_tokens_per_s": figures_b["tokens_per_s"],
+                  f"batch{size}_vs_batch1": round(figures_b["tokens_per_s"] / batch1["tokens_per_s"], 3),
+                  f"batch{size}_rows_per_step": figures_b["rows_per_step"]})
 
     best, step_kind = eager, "eager"
     if not args.no_compile:

@@ -43,7 +43,10 @@ def test_the_gpu_check_runs_dry_on_the_cpu_and_prints_every_figure(tmp_path):
     assert figures["decode_step"] == "eager" and figures["decode_tokens_per_s"] > 0
     assert figures["hbm_bandwidth_tbps"] is None and figures["roofline_ratio"] is None  # no HBM on a CPU
     assert figures["visual_thought_vs_step"] > 0 and figures["visual_thought_ms"] > 0
-    assert figures["batch8_decode_tokens_per_s"] is None and figures["batch16_decode_tokens_per_s"] is None
+    for size in (8, 16):  # decoded by the batching engine (its correctness: tests/test_batching.py)
+        assert figures[f"batch{size}_decode_tokens_per_s"] > 0 and figures[f"batch{size}_vs_batch1"] > 0
+        assert 1 <= figures[f"batch{size}_rows_per_step"] <= size
+    assert figures["batch1_decode_tokens_per_s"] > 0
     step = figures["lora_train_step"]
     assert step["sequence"] == 1200 and step["tokens_per_s"] > 0 and step["trainable_parameters"] > 0
     assert step["loss_first"] > 0 and step["peak_rss_gib"] > 0
