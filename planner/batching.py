@@ -44,6 +44,8 @@ from typing import Optional
 
 import torch
 
+from .sequence import check_feed
+
 log = logging.getLogger(__name__)
 
 # Room a layout leaves after the longest row, so that a few hundred steps pass before the next one.
@@ -107,13 +109,7 @@ class BatchedSequence:
 
     def feed(self, ids: list[int], *, pad_inputs: Optional[torch.Tensor] = None) -> torch.Tensor:
         """One step of the batch over ``ids`` (n tokens); returns their last-layer hidden states [n, d]."""
-        if self.length + len(ids) > self.max_length:
-            raise ValueError(f"this sequence holds {self.max_length} tokens; {self.length} are in, "
-                             f"{len(ids)} more do not fit")
-        if pad_inputs is not None:
-            pads = sum(token == self.engine.pad_id for token in ids)
-            if pads != pad_inputs.shape[0]:
-                raise ValueError(f"{pads} pads in the chunk but {pad_inputs.shape[0]} pad inputs")
+        check_feed(self, ids, self.engine.pad_id, pad_inputs)
         hidden, logits = self.engine.run_step(self, _Feed(list(ids), pad_inputs))
         self.logits = logits
         self.length += len(ids)

@@ -81,8 +81,6 @@ class CachedSequence:
 
     def _make_room(self, n: int) -> None:
         """Grow the cache (double its generated slots, at most to ``max_length``) when n more tokens do not fit."""
-        if self.length + n > self.max_length:
-            raise ValueError(f"this sequence holds {self.max_length} tokens; {self.length} are in, {n} more do not fit")
         if self.length + n <= self.filled.shape[-1]:
             return
         allotment = max(2 * (self.filled.shape[-1] - self.prompt_length), self.length + n - self.prompt_length)
@@ -106,6 +104,7 @@ class CachedSequence:
         ``pad_inputs`` [K, d]: the input embeddings of the chunk's ``<|vt_pad|>`` positions, in order (Z of a
         thought), instead of the pad token's embedding.
         """
+        check_feed(self, ids, self.decoder.vt.pad, pad_inputs)
         n = len(ids)
         self._make_room(n)
         at = self.length - self.prompt_length  # index of the first of them among the generated positions
@@ -113,8 +112,6 @@ class CachedSequence:
         embeds = self.decoder.language_model.embed_tokens(chunk)  # [1, n, d]
         if pad_inputs is not None:
             pads = chunk[0] == self.decoder.vt.pad  # [n]
-            if int(pads.sum()) != pad_inputs.shape[0]:
-                raise ValueError(f"{int(pads.sum())} pads in the chunk but {pad_inputs.shape[0]} pad inputs")
             embeds = embeds.clone()
             embeds[0, pads] = pad_inputs.to(embeds.dtype)
         self.filled[..., self.length : self.length + n] = True
@@ -142,6 +139,18 @@ class CachedSequence:
 
     def close(self) -> None:
         """Nothing to give back: the cache goes with the request (``BatchedSequence.close`` leaves a batch)."""
+
+
+def check_feed(sequence, ids: list[int], pad_id: int, pad_inputs: Optional[torch.Tensor]) -> None:
+    """What every kind of sequence refuses before a forward: a feed past its capacity (``length`` of
+    ``max_length`` tokens in), and pad inputs [K, d] that are not one per ``<|vt_pad|>`` of the feed."""
+    if sequence.length + len(ids) > sequence.max_length:
+        raise ValueError(f"this sequence holds {sequence.max_length} tokens; {sequence.length} are in, "
+                         f"{len(ids)} more do not fit")
+    if pad_inputs is not None:
+        pads = sum(token == pad_id for token in ids)
+        if pads != pad_inputs.shape[0]:
+            raise ValueError(f"{pads} pads in the chunk but {pad_inputs.shape[0]} pad inputs")
 
 
 @contextmanager

@@ -23,6 +23,7 @@ from planner.interface import Cancelled, DeadlineExceeded
 from planner.latent import decode_latent
 from planner.registry import load_planner
 from planner.runtime import ModelPlanner
+from planner.sequence import CachedSequence
 from server.config import ServerConfig
 
 from test_server_common import plan_body, serve
@@ -184,6 +185,25 @@ def test_a_cancelled_or_late_request_leaves_the_batch_and_the_others_finish(solo
         assert batched.plan(long, _image()).trace == expected.trace
     finally:
         batched.close()
+
+
+@pytest.mark.parametrize("batched", [False, True], ids=["alone", "batched"])
+def test_a_feed_past_capacity_or_with_a_wrong_number_of_pad_inputs_is_refused_before_any_forward(solo, batched):
+    decoder = solo.decoder
+    batch = decoder.encode_prompt(_image(), "Pick the bowl.")
+    with torch.inference_mode():
+        sequence = CachedSequence(decoder, batch, capacity=decoder.k + 2, allotment=0 if batched else 256)
+        if batched:
+            sequence = BatchEngine(decoder, 2).open(sequence)
+        before = sequence.length
+        with pytest.raises(ValueError, match=f"holds {before + decoder.k + 2} tokens; {before} are in, "
+                                             f"{decoder.k + 3} more do not fit"):
+            sequence.feed(decoder.vt.span(decoder.k) + [decoder.vt.end])
+        with pytest.raises(ValueError, match=f"{decoder.k} pads in the chunk but 1 pad inputs"):
+            sequence.feed(decoder.vt.span(decoder.k), pad_inputs=torch.zeros(1, decoder.model.config.text_config.hidden_size))
+        assert sequence.length == before
+        sequence.feed(decoder.vt.span(decoder.k))  # exactly the capacity still fits
+        assert sequence.length == before + decoder.k + 2
 
 
 def test_max_batch_size_must_be_at_least_one():
