@@ -78,6 +78,16 @@ def executed(run: Path) -> list:
     return sorted((s.episode, s.step, s.executed_action, s.result) for s in read_steps(run))
 
 
+def paired_runs(first: tuple[tuple[str, ...], argparse.Namespace],
+                second: tuple[tuple[str, ...], argparse.Namespace]) -> tuple[float, float, bool]:
+    """The baseline run and the candidate run, each ``(endpoints, args)``, one after the other: their seconds, and
+    whether they executed the same actions (a speed-up that changes what the planner does is not one)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        first_s = timed_run(first[0], Path(tmp) / "first", first[1])
+        second_s = timed_run(second[0], Path(tmp) / "second", second[1])
+        return first_s, second_s, executed(Path(tmp) / "first") == executed(Path(tmp) / "second")
+
+
 def eval_arguments(doc: str, *, episodes: int, workers: int, workers_help: str) -> argparse.ArgumentParser:
     """The options of a bench that times ``run_eval`` against servers it starts: the checkpoint and the run."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
@@ -99,10 +109,7 @@ def main() -> None:
         for process, url in servers:
             wait_ready(process, url)
         urls = tuple(url for _, url in servers)
-        with tempfile.TemporaryDirectory() as tmp:
-            one_s = timed_run(urls[:1], Path(tmp) / "one", args)
-            two_s = timed_run(urls, Path(tmp) / "two", args)
-            identical = executed(Path(tmp) / "one") == executed(Path(tmp) / "two")
+        one_s, two_s, identical = paired_runs((urls[:1], args), (urls, args))
     finally:
         for process, _ in servers:
             process.terminate()

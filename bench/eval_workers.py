@@ -15,10 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
-from pathlib import Path
 
-from eval_scaling import eval_arguments, executed, start_server, timed_run, wait_ready
+from eval_scaling import eval_arguments, paired_runs, start_server, wait_ready
 
 
 def main() -> None:
@@ -29,10 +27,8 @@ def main() -> None:
     process, url = start_server(args.checkpoint, "--max-batch-size", str(args.max_batch_size))
     try:
         wait_ready(process, url)
-        with tempfile.TemporaryDirectory() as tmp:
-            one_s = timed_run((url,), Path(tmp) / "one", argparse.Namespace(**{**vars(args), "workers": 1}))
-            many_s = timed_run((url,), Path(tmp) / "many", args)
-            identical = executed(Path(tmp) / "one") == executed(Path(tmp) / "many")
+        one_worker = argparse.Namespace(**{**vars(args), "workers": 1})
+        one_s, many_s, identical = paired_runs(((url,), one_worker), ((url,), args))
     finally:
         process.terminate()
         process.wait(timeout=30)
