@@ -186,6 +186,21 @@ def test_resuming_with_other_settings_is_refused(dataset, tmp_path):
     assert result.returncode == 2 and "not a generated dataset folder" in result.stderr
 
 
+@pytest.mark.parametrize("options, message", [
+    (["--modality", "random", "--share", "0"], "--share applies to --modality adaptive, not random (it would be ignored)"),
+    (["--p", "0.5"], "--p applies to --modality random, not adaptive"),
+    (["--modality", "always", "--threshold", "0.2", "--seed", "3"],
+     "--threshold applies to --modality adaptive, --seed applies to --modality random, not always"),
+])
+def test_a_modality_option_given_with_another_modality_is_refused(dataset, tmp_path, options, message):
+    result = subprocess.run(
+        [sys.executable, "-m", "sim_harness", "datagen", "variant", "--src", str(dataset), "--out", str(tmp_path / "v"),
+         *options], cwd=REPO, capture_output=True, text=True,
+    )
+    assert result.returncode == 2 and message in result.stderr, result.stderr
+    assert not (tmp_path / "v").exists()
+
+
 def test_variants_are_written_from_the_same_simulation(dataset, tmp_path):
     always = write_variant(dataset, tmp_path / "always", VariantConfig(modality=ModalityPolicy("always")))
     text = write_variant(dataset, tmp_path / "text", VariantConfig(modality=ModalityPolicy("text")))

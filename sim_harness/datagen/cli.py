@@ -63,17 +63,32 @@ def datagen(
     typer.echo(_summary(stats))
 
 
+# Which modality each of variant's modality options steers; given with another, it would be silently ignored.
+_MODALITY_OF_OPTION = {"--share": "adaptive", "--threshold": "adaptive", "--p": "random", "--seed": "random"}
+
+
+def _refuse_options_of_other_modalities(modality: str, given: dict[str, Optional[float]]) -> None:
+    misplaced = [option for option, value in given.items() if value is not None and _MODALITY_OF_OPTION[option] != modality]
+    if misplaced:
+        raise ValueError(", ".join(f"{option} applies to --modality {_MODALITY_OF_OPTION[option]}" for option in misplaced)
+                         + f", not {modality} (it would be ignored)")
+
+
 @app.command()
 def variant(
     src: Annotated[Path, typer.Option(help="A generated dataset folder.")],
     out: Annotated[Path, typer.Option(help="Where to write the variant (may be --src itself).")],
     n: Annotated[Optional[int], typer.Option(help="Examples (default: the source's n).")] = None,
     modality: Annotated[str, typer.Option(help=f"Which steps get a visual thought: {', '.join(STRATEGIES)}.")] = "adaptive",
-    share: Annotated[float, typer.Option(help="adaptive: target share of steps with a visual thought.")] = 0.75,
+    share: Annotated[
+        Optional[float], typer.Option(help="adaptive: target share of steps with a visual thought [default: 0.75].")
+    ] = None,
     threshold: Annotated[
         Optional[float], typer.Option(help="adaptive: a fixed tightness threshold instead of searching one for --share.")
     ] = None,
-    p: Annotated[float, typer.Option("--p", help="random: probability that a step gets a visual thought.")] = 0.75,
+    p: Annotated[
+        Optional[float], typer.Option("--p", help="random: probability that a step gets a visual thought [default: 0.75].")
+    ] = None,
     seed: Annotated[Optional[int], typer.Option(help="random: seed of the draws (default: the source's seed).")] = None,
     k: Annotated[int, typer.Option("--k", help="Pad tokens per visual thought (the checkpoint's num_latent_tokens).")] = 16,
     expander: Annotated[str, typer.Option(help="deterministic, or llm (an OpenAI-compatible chat endpoint).")] = "deterministic",
@@ -95,8 +110,11 @@ def variant(
                 raise ValueError("--expander llm needs --llm-base-url and --llm-model")
             llm = LLMExpanderConfig(base_url=llm_base_url, model=llm_model, api_key_env=llm_key_env,
                                     concurrency=llm_concurrency)
+        _refuse_options_of_other_modalities(modality, {"--share": share, "--threshold": threshold, "--p": p,
+                                                       "--seed": seed})
         draws_seed = read_settings(src)["seed"] if seed is None else seed
-        policy = ModalityPolicy(strategy=modality, share=share, threshold=threshold, p=p, seed=draws_seed)  # type: ignore[arg-type]
+        chosen = {key: value for key, value in (("share", share), ("p", p)) if value is not None}
+        policy = ModalityPolicy(strategy=modality, threshold=threshold, seed=draws_seed, **chosen)  # type: ignore[arg-type]
         config = VariantConfig(modality=policy, k=k, expander=expander, llm=llm, tokenizer=tokenizer)  # type: ignore[arg-type]
         stats = write_variant(src, out, config, n=n)
     except (DatasetError, ValueError) as exc:
