@@ -81,13 +81,13 @@ def variant(
     n: Annotated[Optional[int], typer.Option(help="Examples (default: the source's n).")] = None,
     modality: Annotated[str, typer.Option(help=f"Which steps get a visual thought: {', '.join(STRATEGIES)}.")] = "adaptive",
     share: Annotated[
-        Optional[float], typer.Option(help="adaptive: target share of steps with a visual thought [default: 0.75].")
+        Optional[float], typer.Option(help="adaptive: target share of steps with a visual thought (default 0.75).")
     ] = None,
     threshold: Annotated[
         Optional[float], typer.Option(help="adaptive: a fixed tightness threshold instead of searching one for --share.")
     ] = None,
     p: Annotated[
-        Optional[float], typer.Option("--p", help="random: probability that a step gets a visual thought [default: 0.75].")
+        Optional[float], typer.Option("--p", help="random: probability that a step gets a visual thought (default 0.75).")
     ] = None,
     seed: Annotated[Optional[int], typer.Option(help="random: seed of the draws (default: the source's seed).")] = None,
     k: Annotated[int, typer.Option("--k", help="Pad tokens per visual thought (the checkpoint's num_latent_tokens).")] = 16,
