@@ -14,7 +14,7 @@ setup: $(STAMP)
 
 $(STAMP): pyproject.toml client/pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e ./client -e '.[dev]'
+	$(PY) -m pip install -q --disable-pip-version-check -c constraints.txt -e ./client -e '.[dev,ray]'
 	touch $@
 
 # The suite (under 10 minutes on 2 cores); the checks marked slow (full-width 8B layers, data-parallel training,

@@ -1,12 +1,16 @@
-"""Closed-loop episodes per minute over one /plan server against two, the same run and the same harness workers.
+"""Closed-loop episodes per minute over one /plan server against two, and through local workers against Ray tasks;
+the same run and the same number of episodes in flight.
 
-    python bench/eval_scaling.py [--episodes 30] [--workers 4] [--checkpoint checkpoints/apivot-tiny]
+    python bench/eval_scaling.py [--episodes 30] [--workers 4] [--checkpoint checkpoints/apivot-tiny] [--no-ray]
 
-Starts two servers on loopback (one torch thread each), runs the same `--episodes`-episode containment/id
-evaluation first against one of them and then against both (`--endpoint` twice), and checks that the two runs
-executed the same actions. The last line is one JSON object: `episodes_per_min_1_endpoint`,
-`episodes_per_min_2_endpoints`, `endpoints_2_vs_1`, `identical_episodes`. On a machine with fewer cores than two
-servers plus the workers need, the ratio measures the cores, not the routing: say how many there were.
+Starts two servers on loopback (one torch thread each) and runs the same `--episodes`-episode containment/id
+evaluation against one of them, then against both (`--endpoint` twice), then against both again as Ray tasks on a
+local Ray instance with `--workers` CPUs (started before the clock, as a `ray start` cluster would be; its start is
+reported apart), and checks that the runs executed the same actions. The last line is one JSON object:
+`episodes_per_min_1_endpoint`, `episodes_per_min_2_endpoints`, `endpoints_2_vs_1`, `episodes_per_min_ray`,
+`ray_vs_local` (Ray over local workers, both with 2 endpoints, run one after the other), `ray_start_s`, `identical_episodes`. On a machine
+with fewer cores than two servers plus the workers need, the ratios measure the cores, not the routing: say how
+many there were.
 """
 
 from __future__ import annotations
@@ -65,7 +69,7 @@ def wait_ready(process: subprocess.Popen, url: str, timeout_s: float = 180.0) ->
 
 def timed_run(endpoints: tuple[str, ...], out: Path, args: argparse.Namespace) -> float:
     config = EvalConfig(
-        suite=args.suite, episodes=args.episodes, out=out, workers=args.workers, progress=False,
+        suite=args.suite, episodes=args.episodes, out=out, workers=args.workers, progress=False, ray=args.ray,
         planner=PlannerConfig(endpoints=endpoints, max_new_tokens=args.max_new_tokens),
         limits=EpisodeLimits(max_steps=args.max_steps),
     )
@@ -97,30 +101,53 @@ def eval_arguments(doc: str, *, episodes: int, workers: int, workers_help: str) 
     parser.add_argument("--workers", type=int, default=workers, help=workers_help)
     parser.add_argument("--max-steps", type=int, default=4, help="Planner calls per episode at most.")
     parser.add_argument("--max-new-tokens", type=int, default=256)
+    parser.set_defaults(ray=None)  # local worker processes; a run's Ray address otherwise
     return parser
 
 
 def main() -> None:
-    parser = eval_arguments(__doc__, episodes=30, workers=4, workers_help="Harness worker processes (both runs).")
+    parser = eval_arguments(__doc__, episodes=30, workers=4, workers_help="Episodes in flight (every run).")
+    parser.add_argument("--no-ray", action="store_true", help="Skip the Ray run (Ray is the optional [ray] extra).")
     args = parser.parse_args()
 
     servers = [start_server(args.checkpoint) for _ in range(2)]
+    ray_started, ray_start_s, local_s, ray_s, ray_identical = False, None, None, None, None
     try:
         for process, url in servers:
             wait_ready(process, url)
         urls = tuple(url for _, url in servers)
         one_s, two_s, identical = paired_runs((urls[:1], args), (urls, args))
+        if not args.no_ray:
+            from sim_harness.evaluation import ray_backend
+
+            started = time.perf_counter()
+            ray_started = ray_backend.connect("local", args.workers)
+            ray_start_s = time.perf_counter() - started
+            # The local run again, beside the Ray run: the pair's ratio does not span the minutes between them.
+            local_s, ray_s, ray_identical = paired_runs((urls, args), (urls, argparse.Namespace(**{**vars(args),
+                                                                                           "ray": "local"})))
     finally:
+        if ray_started:
+            ray_backend.disconnect()
         for process, _ in servers:
             process.terminate()
             process.wait(timeout=30)
     one, two = args.episodes / one_s * 60, args.episodes / two_s * 60
-    print(f"1 endpoint: {one:.2f} episodes/min; 2 endpoints: {two:.2f} ({two / one:.2f}x); "
-          f"same episodes: {identical}; {os.cpu_count()} cores")
+    on_ray = args.episodes / ray_s * 60 if ray_s else None
+    ray_vs_local = local_s / ray_s if ray_s else None
+    print(f"1 endpoint: {one:.2f} episodes/min; 2 endpoints: {two:.2f} ({two / one:.2f}x); same episodes: "
+          f"{identical}; {os.cpu_count()} cores")
+    if on_ray is not None:
+        print(f"2 endpoints on Ray: {on_ray:.2f} episodes/min ({ray_vs_local:.2f}x local workers beside it; Ray started in "
+              f"{ray_start_s:.1f} s); same episodes: {ray_identical}")
     print(json.dumps({
         "episodes": args.episodes, "workers": args.workers, "cpu_count": os.cpu_count(),
         "episodes_per_min_1_endpoint": round(one, 3), "episodes_per_min_2_endpoints": round(two, 3),
-        "endpoints_2_vs_1": round(two / one, 3), "identical_episodes": identical,
+        "endpoints_2_vs_1": round(two / one, 3),
+        "episodes_per_min_ray": None if on_ray is None else round(on_ray, 3),
+        "ray_vs_local": None if ray_vs_local is None else round(ray_vs_local, 3),
+        "ray_start_s": None if ray_start_s is None else round(ray_start_s, 2),
+        "identical_episodes": identical and ray_identical is not False,
     }))
 
 

@@ -74,6 +74,11 @@ MaxStepsOpt = Annotated[Optional[int], typer.Option(help="Step limit per episode
 TimeoutOpt = Annotated[float, typer.Option(help="Wall-time limit per episode, in seconds.")]
 ImageSizeOpt = Annotated[int, typer.Option(help="Observation image side in pixels.")]
 ProgressOpt = Annotated[bool, typer.Option(help="Show the live progress bar.")]
+RayOpt = Annotated[Optional[str], typer.Option(
+    metavar="ADDRESS",
+    help="Run each episode as a Ray task (pip install '.[ray]'): 'local' starts Ray on this machine with --workers "
+         "CPUs, 'auto' joins the cluster this machine is in (ray start), or host:6379 / ray://host:10001. "
+         "--workers is then the number of episodes in flight.")]
 
 
 @app.command("eval")
@@ -106,6 +111,7 @@ def eval_command(
              "this many seconds; shorter outages are retried with backoff.")] = DEFAULTS.endpoint_timeout_s,
     ready_timeout_s: Annotated[float, typer.Option(help="Wait for a loading server.")] = DEFAULTS.ready_timeout_s,
     progress: ProgressOpt = True,
+    ray: RayOpt = None,
 ) -> None:
     """Closed-loop evaluation of a planner on a suite (receding horizon: execute the first action, re-observe)."""
     if mode not in ("adaptive", "always", "never", "oracle"):
@@ -117,7 +123,7 @@ def eval_command(
         )
     _run(EvalConfig(
         suite=suite, episodes=episodes, out=out, seed=seed, workers=workers, resume=resume,
-        harness_planner=harness_planner, label=label, progress=progress,
+        harness_planner=harness_planner, label=label, progress=progress, ray=ray,
         planner=PlannerConfig(
             endpoints=tuple(endpoint), planner=planner, api_key=api_key, mode=mode, max_new_tokens=max_new_tokens,
             temperature=temperature, request_timeout_s=request_timeout_s, endpoint_timeout_s=endpoint_timeout_s,
@@ -140,11 +146,12 @@ def expert_command(
     episode_timeout_s: TimeoutOpt = _LIMIT_DEFAULTS.episode_timeout_s,
     image_size: ImageSizeOpt = _LIMIT_DEFAULTS.image_size,
     progress: ProgressOpt = True,
+    ray: RayOpt = None,
 ) -> None:
     """The privileged expert through the same closed loop, writing the same files as `eval`."""
     _run(EvalConfig(
         suite=suite, episodes=episodes, out=out, seed=seed, workers=workers, resume=resume,
-        harness_planner="expert", label=label, progress=progress,
+        harness_planner="expert", label=label, progress=progress, ray=ray,
         limits=EpisodeLimits(max_steps=max_steps, episode_timeout_s=episode_timeout_s, image_size=image_size),
     ))
 

@@ -1,5 +1,5 @@
-"""A whole evaluation run: N episodes of one suite with one planner, in a pool of worker processes, logged to a
-resumable run folder with a live progress bar.
+"""A whole evaluation run: N episodes of one suite with one planner, in a pool of worker processes (or as tasks on
+a Ray cluster, ray_backend.py), logged to a resumable run folder with a live progress bar.
 
 Each worker process owns its own planner and builds a fresh PyBullet DIRECT env per episode, and an episode's
 result depends only on (suite, index, seed, planner), so results are the same whatever the worker count. Only the
@@ -57,6 +57,7 @@ class EvalConfig:
     limits: EpisodeLimits = field(default_factory=EpisodeLimits)
     label: Optional[str] = None
     progress: bool = True
+    ray: Optional[str] = None  # a Ray cluster to run the episodes on ('local', 'auto', an address); None: local workers
 
 
 def git_state() -> dict:
@@ -95,6 +96,7 @@ def _manifest(config: EvalConfig, planner: EpisodePlanner) -> Manifest:
             "episodes": config.episodes,
             "seed": config.seed,
             "workers": config.workers,
+            "ray": config.ray,
             "harness_planner": config.harness_planner,
             "planner_identity": planner.identity(),
             "endpoints": list(config.planner.endpoints),
@@ -139,7 +141,9 @@ def run_eval(config: EvalConfig, on_episode: Optional[Callable[[EpisodeRecord], 
         raise EvalError(f"--workers must be >= 1, got {config.workers}")
     _check_suite(config.suite)
     planner = make_planner(config.harness_planner, config.planner)
+    ray_started = False
     try:
+        ray_started = _connect_ray(config)  # before the run folder is made: an unreachable cluster leaves none
         manifest = _manifest(config, planner)
         run = RunFolder(config.out)
         with run:
@@ -155,12 +159,7 @@ def run_eval(config: EvalConfig, on_episode: Optional[Callable[[EpisodeRecord], 
                 file=sys.stderr,
             )
             try:
-                results = (
-                    _run_inline(planner, config, todo)
-                    if config.workers == 1 or len(todo) <= 1
-                    else _run_pool(config, todo)
-                )
-                for record, steps in results:
+                for record, steps in _results(planner, config, todo):
                     run.append(record, steps)
                     episodes.append(record)
                     run.write_summary(run_summary(manifest, episodes, config.episodes))
@@ -176,6 +175,22 @@ def run_eval(config: EvalConfig, on_episode: Optional[Callable[[EpisodeRecord], 
         return summary
     finally:
         planner.close()
+        if ray_started:
+            from . import ray_backend
+
+            ray_backend.disconnect()
+
+
+def _connect_ray(config: EvalConfig) -> bool:
+    """Join the run's Ray cluster, if it has one; True when this run started it (and stops it at the end)."""
+    if config.ray is None:
+        return False
+    from . import ray_backend
+
+    try:
+        return ray_backend.connect(config.ray, config.workers)
+    except ray_backend.RayUnavailable as exc:
+        raise EvalError(str(exc)) from exc
 
 
 def _harness_failure(config: EvalConfig, index: int, exc: BaseException) -> EvalError:
@@ -189,6 +204,16 @@ def _harness_failure(config: EvalConfig, index: int, exc: BaseException) -> Eval
     )
 
 
+def _results(planner: EpisodePlanner, config: EvalConfig,
+             todo: list[int]) -> Iterator[tuple[EpisodeRecord, list[StepRecord]]]:
+    if config.ray is not None:
+        yield from _run_ray(config, todo)
+    elif config.workers == 1 or len(todo) <= 1:
+        yield from _run_inline(planner, config, todo)
+    else:
+        yield from _run_pool(config, todo)
+
+
 def _run_inline(
     planner: EpisodePlanner, config: EvalConfig, todo: list[int]
 ) -> Iterator[tuple[EpisodeRecord, list[StepRecord]]]:
@@ -198,6 +223,15 @@ def _run_inline(
         except Exception as exc:
             raise _harness_failure(config, index, exc) from exc
         yield result
+
+
+def _run_ray(config: EvalConfig, todo: list[int]) -> Iterator[tuple[EpisodeRecord, list[StepRecord]]]:
+    from . import ray_backend
+
+    yield from ray_backend.run_tasks(
+        config.harness_planner, config.planner, config.suite, config.seed, config.limits, todo,
+        in_flight_max=config.workers, on_failure=lambda index, exc: _harness_failure(config, index, exc),
+    )
 
 
 # -- worker processes
