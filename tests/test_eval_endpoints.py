@@ -90,8 +90,9 @@ def test_endpoints_serving_different_checkpoints_under_one_name_are_refused(two_
         make_planner("endpoint", PlannerConfig(endpoints=(first.url, first.url)))
 
 
-def test_an_endpoint_lost_mid_run_leaves_the_rotation_and_the_run_finishes_on_the_other(two_servers, tmp_path):
-    _, survivor = two_servers
+def lose_an_endpoint_mid_run(survivor: BackgroundServer, out: Path, *, episodes: int, **settings) -> None:
+    """A run over a doomed server and ``survivor``, the doomed one stopped once the first episode is logged: the run
+    completes, and executes what a run against ``survivor`` alone does. ``settings``: more EvalConfig fields."""
     doomed = random_server().start()
     stopped = threading.Event()
 
@@ -100,12 +101,17 @@ def test_an_endpoint_lost_mid_run_leaves_the_rotation_and_the_run_finishes_on_th
             doomed.stop()
             stopped.set()
 
-    config = dict(suite="containment/id", episodes=3, workers=1, progress=False, limits=LIMITS)
+    config = dict(suite="containment/id", episodes=episodes, progress=False, limits=LIMITS, **settings)
     planner = PlannerConfig(endpoints=(doomed.url, survivor.url), endpoint_timeout_s=5.0, backoff_s=0.05)
-    summary = run_eval(EvalConfig(**config, out=tmp_path / "lost", planner=planner), on_episode=stop_after_first)
-    assert stopped.is_set() and summary["complete"] and summary["episodes"] == 3
-    run_eval(EvalConfig(**config, out=tmp_path / "one", planner=PlannerConfig(endpoints=(survivor.url,))))
-    assert executed(tmp_path / "lost") == executed(tmp_path / "one")
+    summary = run_eval(EvalConfig(**config, out=out / "lost", planner=planner), on_episode=stop_after_first)
+    assert stopped.is_set() and summary["complete"] and summary["episodes"] == episodes
+    config.pop("ray", None)
+    run_eval(EvalConfig(**config, out=out / "one", planner=PlannerConfig(endpoints=(survivor.url,))))
+    assert executed(out / "lost") == executed(out / "one")
+
+
+def test_an_endpoint_lost_mid_run_leaves_the_rotation_and_the_run_finishes_on_the_other(two_servers, tmp_path):
+    lose_an_endpoint_mid_run(two_servers[1], tmp_path, episodes=3, workers=1)
 
 
 def test_a_failing_endpoint_backs_off_doubling_honours_retry_after_and_rejoins_on_an_answer(two_servers):

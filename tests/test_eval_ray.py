@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -17,7 +16,7 @@ from sim_harness.evaluation.loop import EpisodeLimits
 from sim_harness.evaluation.planners import PlannerConfig
 from sim_harness.evaluation.runlog import read_episodes, read_manifest
 from sim_harness.evaluation.runner import EvalConfig, EvalError, run_eval
-from test_eval_endpoints import executed, random_server
+from test_eval_endpoints import executed, lose_an_endpoint_mid_run, random_server
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed: pip install '.[ray]'")
 from sim_harness.evaluation import ray_backend  # noqa: E402
@@ -111,22 +110,7 @@ def test_a_ray_worker_killed_mid_run_loses_no_finished_episode_and_the_run_compl
 @pytest.mark.slow
 def test_an_endpoint_lost_mid_ray_run_leaves_the_rotation_and_the_run_finishes_on_the_other(
         cluster, two_servers, tmp_path):
-    _, survivor = two_servers
-    doomed = random_server().start()
-    stopped = threading.Event()
-
-    def stop_after_first(record):
-        if not stopped.is_set():
-            doomed.stop()
-            stopped.set()
-
-    config = dict(suite="containment/id", episodes=4, workers=2, progress=False, limits=LIMITS)
-    planner = PlannerConfig(endpoints=(doomed.url, survivor.url), endpoint_timeout_s=5.0, backoff_s=0.05)
-    summary = run_eval(EvalConfig(**config, out=tmp_path / "lost", planner=planner, ray="local"),
-                       on_episode=stop_after_first)
-    assert stopped.is_set() and summary["complete"] and summary["episodes"] == 4
-    run_eval(EvalConfig(**config, out=tmp_path / "one", planner=PlannerConfig(endpoints=(survivor.url,))))
-    assert executed(tmp_path / "lost") == executed(tmp_path / "one")
+    lose_an_endpoint_mid_run(two_servers[1], tmp_path, episodes=4, workers=2, ray="local")
 
 
 @pytest.mark.slow
