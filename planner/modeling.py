@@ -13,10 +13,12 @@ Shapes: d = text hidden size, V = embedding rows (>= len(tokenizer)).
 
 from __future__ import annotations
 
+import copy
+import itertools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 from tokenizers import AddedToken
@@ -204,7 +206,38 @@ def apply_adapter(model: Qwen3VLForConditionalGeneration, adapter_dir: str, *, m
         peft_model = PeftModel.from_pretrained(model, adapter_dir, is_trainable=False)
     except (OSError, ValueError, RuntimeError, KeyError) as exc:
         raise ModelLoadError(f"cannot apply the adapter {adapter_dir}: {type(exc).__name__}: {exc}") from exc
-    return peft_model.merge_and_unload().eval() if merge else peft_model
+    # Unmerged: the model itself, its targeted layers now LoRA layers that add B A x to the base's output.
+    return peft_model.merge_and_unload().eval() if merge else peft_model.get_base_model().eval()
+
+
+def shared_copy(model: torch.nn.Module) -> torch.nn.Module:
+    """A module tree of its own over the same parameter and buffer tensors: an adapter injected into the copy (its
+    LoRA layers, its own embedding rows) stays out of the original and out of every other copy."""
+    memo = {id(t): t for t in itertools.chain(model.parameters(), model.buffers())}
+    return copy.deepcopy(model, memo)
+
+
+class SharedBases:
+    """Base models loaded once for all the checkpoints that name them (``--share-base``).
+
+    Each planner gets ``shared_copy`` of the base and applies its adapter unmerged, so N adapters over one 8B hold
+    one copy of its weights plus N adapters (LoRA matrices, and the embedding / lm_head copies of an adapter that
+    trains them); the price is the unmerged LoRA's extra matmuls at every step. A key says what makes two loads the
+    same base: the resolved folder, device, dtype and attention kernel.
+    """
+
+    def __init__(self) -> None:
+        self._models: dict[tuple, torch.nn.Module] = {}
+
+    def get(self, key: tuple, load: Callable[[], torch.nn.Module]) -> torch.nn.Module:
+        if key not in self._models:
+            self._models[key] = load()
+        else:
+            log.info("base %s already loaded: sharing its weights", key[0])
+        return shared_copy(self._models[key])
+
+    def __len__(self) -> int:
+        return len(self._models)
 
 
 def stop_token_ids(model: Qwen3VLForConditionalGeneration, tokenizer) -> frozenset[int]:
@@ -283,8 +316,10 @@ def load_planner_model(
     dtype: Optional[str | torch.dtype] = None,
     allow_download: bool = False,
     attn_implementation: Optional[str] = None,
+    bases: Optional[SharedBases] = None,
 ) -> PlannerModel:
-    """Load a checkpoint for inference: base -> visual-thought tokens -> adapter (merged) -> f_phi."""
+    """Load a checkpoint for inference: base -> visual-thought tokens -> adapter (merged) -> f_phi. With ``bases``,
+    the base comes from there (loaded once for every checkpoint that names it) and the adapter stays unmerged."""
     checkpoint_dir = Path(checkpoint_dir)
     manifest = manifest or Manifest.load(checkpoint_dir)
     if manifest.kind != "model" or not manifest.base_model:
@@ -293,14 +328,21 @@ def load_planner_model(
     base_ref = resolve_ref(checkpoint_dir, manifest.base_model)
     processor_ref = resolve_ref(checkpoint_dir, manifest.processor or manifest.base_model)
     processor = load_processor(processor_ref, allow_download=allow_download)
-    model = load_base_model(base_ref, device=device, dtype=dtype, allow_download=allow_download,
-                            attn_implementation=attn_implementation)
+    def load_base() -> Qwen3VLForConditionalGeneration:
+        return load_base_model(base_ref, device=device, dtype=dtype, allow_download=allow_download,
+                               attn_implementation=attn_implementation)
+
+    if bases is None:
+        model = load_base()
+    else:
+        model = bases.get((base_ref, str(device), str(dtype), attn_implementation), load_base)  # base_ref: resolved
     check_processor_matches_model(processor, model)
+    # On a shared base the rows of tokens it lacked are written again with the same values (a pure function of it).
     vt_ids = add_visual_thought_tokens(model, processor.tokenizer, manifest.visual_thought_tokens)
     adapter_ref = None
     if manifest.adapter:
         adapter_ref = str((checkpoint_dir / manifest.adapter).resolve())
-        model = apply_adapter(model, adapter_ref)
+        model = apply_adapter(model, adapter_ref, merge=bases is None)
     f_phi = None
     if manifest.projection_head:
         f_phi = load_projection_head(checkpoint_dir / manifest.projection_head, device=device)

@@ -24,7 +24,7 @@ from .grammar import parse_output
 from .interface import Planner, PlanResult, check_deadline
 from .latent import encode_latent, encode_visual_targets
 from .manifest import Manifest, content_hash
-from .modeling import PlannerModel, load_planner_model
+from .modeling import PlannerModel, SharedBases, load_planner_model
 from .prompts import build_prompt
 
 
@@ -78,16 +78,18 @@ class ModelPlanner(Planner):
         attn_implementation: Optional[str] = None,
         max_prompt_tokens: Optional[int] = None,
         max_batch_size: int = 1,
+        bases: Optional[SharedBases] = None,
     ) -> "ModelPlanner":
         """Load a model checkpoint; nothing is downloaded unless ``allow_download``. ``device`` / ``dtype``: as
         ``planner.modeling.select_device`` reads them; ``attn_implementation``: transformers' attention kernel;
         ``compile_decode``: compile the decode step at ``warmup`` (see ``planner.decoding``); ``max_prompt_tokens``:
-        see ``prompt_token_limit``; ``max_batch_size``: how many calls decode together in one batch."""
+        see ``prompt_token_limit``; ``max_batch_size``: how many calls decode together in one batch; ``bases``: base
+        models shared with other planners (``planner.modeling.SharedBases``; the adapter stays unmerged)."""
         checkpoint_dir = Path(checkpoint_dir)
         manifest = manifest or Manifest.load(checkpoint_dir)
         bundle = load_planner_model(
             checkpoint_dir, manifest, device=device, dtype=dtype, allow_download=allow_download,
-            attn_implementation=attn_implementation,
+            attn_implementation=attn_implementation, bases=bases,
         )
         return cls(
             name or manifest.name,

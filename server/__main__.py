@@ -59,6 +59,11 @@ def serve(
         DEFAULTS.attn_implementation,
         help="Attention kernel of model planners (transformers'): sdpa, eager, flash_attention_2, flash_attention_3, flex_attention.",
     ),
+    share_base: bool = typer.Option(
+        DEFAULTS.share_base,
+        help="Model planners whose manifests name the same base load it once and keep their LoRA adapters unmerged "
+        "(one copy of an 8B's weights for several adapters; each step pays the adapter's extra matmuls).",
+    ),
     max_prompt_tokens: Optional[int] = typer.Option(
         DEFAULTS.max_prompt_tokens,
         help="Model planners: prompt tokens a request may bring, image included (422 prompt_too_long beyond, before "
@@ -103,6 +108,7 @@ def serve(
         device=device,
         dtype=dtype,
         attn_implementation=attn_implementation,
+        share_base=share_base,
         max_prompt_tokens=max_prompt_tokens,
         decode_workers=decode_workers,
         header_timeout_s=header_timeout_s,

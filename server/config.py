@@ -54,6 +54,7 @@ class ServerConfig:
     device: str = "auto"  # model planners' device: auto (cuda when present, else cpu), cpu, cuda, cuda:N
     dtype: str = "auto"  # model planners' weights: auto (bfloat16 on cuda, float32 on cpu), float32, bfloat16, float16
     attn_implementation: str = "sdpa"  # transformers' attention kernel of model planners
+    share_base: bool = False  # model planners naming the same base load it once, their adapters unmerged
     # Bounded work per request and per connection (docs/api.md, "Limits").
     max_prompt_tokens: Optional[int] = None  # model planners: None = the model's context less the request's max_new_tokens
     decode_workers: int = 2  # images decoded at once, all planners together (after admission)

@@ -128,6 +128,7 @@ class PlannerService:
         self.draining = False
         self._cut_off = asyncio.Event()  # set when the drain's grace period is over
         self._calls_since_trim = 0  # plan calls ended since the heap was last trimmed
+        self._bases = None  # --share-base: the base models loaded so far (planner.modeling.SharedBases)
 
     # -- loading -------------------------------------------------------------------------------------------------
 
@@ -141,6 +142,10 @@ class PlannerService:
             import torch  # only when asked: a server of non-model planners never imports it
 
             torch.set_num_threads(self.config.torch_threads)  # process-wide; planner threads start after this
+        if self.config.share_base:
+            from planner.modeling import SharedBases
+
+            self._bases = SharedBases()
         for spec in self.config.checkpoints:
             try:
                 self._load(spec)
@@ -158,7 +163,9 @@ class PlannerService:
             verify_hashes(spec.path)
             log.info("verified the files of %s against its hashes in %.1fs", spec.path, time.perf_counter() - started)
         manifest = Manifest.load(spec.path)
-        options = self.config.model_options() if manifest.kind == "model" else {}  # a model's own
+        options = {}  # a model's own
+        if manifest.kind == "model":
+            options = {**self.config.model_options(), "bases": self._bases}
         planner = load_planner(spec.path, name=spec.name, manifest=manifest, **options)
         planner.warmup()
         self.workers[planner.name] = PlannerWorker(planner, self.config.queue_size, self.metrics)
