@@ -83,16 +83,13 @@ def run_tasks(kind: str, planner_config: PlannerConfig, suite: str, seed: int, l
     episode that failed for good."""
     ray = import_ray()
     task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)(_episode)
-    # Put the shared arguments in the object store once, not once per task.
-    shared = [ray.put(kind), ray.put(planner_config), ray.put(suite), ray.put(seed), ray.put(limits)]
     pending = iter(todo)
     in_flight: dict = {}
 
     def submit_next() -> None:
         index: Optional[int] = next(pending, None)
         if index is not None:
-            kind_ref, config_ref, suite_ref, seed_ref, limits_ref = shared
-            in_flight[task.remote(kind_ref, config_ref, suite_ref, index, seed_ref, limits_ref)] = index
+            in_flight[task.remote(kind, planner_config, suite, index, seed, limits)] = index
 
     try:
         for _ in range(in_flight_max):
