@@ -328,6 +328,7 @@ def load_planner_model(
     base_ref = resolve_ref(checkpoint_dir, manifest.base_model)
     processor_ref = resolve_ref(checkpoint_dir, manifest.processor or manifest.base_model)
     processor = load_processor(processor_ref, allow_download=allow_download)
+
     def load_base() -> Qwen3VLForConditionalGeneration:
         return load_base_model(base_ref, device=device, dtype=dtype, allow_download=allow_download,
                                attn_implementation=attn_implementation)
