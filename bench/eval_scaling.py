@@ -8,9 +8,9 @@ evaluation against one of them, then against both (`--endpoint` twice), then aga
 local Ray instance with `--workers` CPUs (started before the clock, as a `ray start` cluster would be; its start is
 reported apart), and checks that the runs executed the same actions. The last line is one JSON object:
 `episodes_per_min_1_endpoint`, `episodes_per_min_2_endpoints`, `endpoints_2_vs_1`, `episodes_per_min_ray`,
-`ray_vs_local` (Ray over local workers, both with 2 endpoints, run one after the other), `ray_start_s`, `identical_episodes`. On a machine
-with fewer cores than two servers plus the workers need, the ratios measure the cores, not the routing: say how
-many there were.
+`ray_vs_local` (Ray over local workers, both with 2 endpoints, run one after the other), `ray_start_s`,
+`identical_episodes`. On a machine with fewer cores than two servers plus the workers need, the ratios measure the
+cores, not the routing: say how many there were.
 """
 
 from __future__ import annotations
@@ -138,8 +138,8 @@ def main() -> None:
     print(f"1 endpoint: {one:.2f} episodes/min; 2 endpoints: {two:.2f} ({two / one:.2f}x); same episodes: "
           f"{identical}; {os.cpu_count()} cores")
     if on_ray is not None:
-        print(f"2 endpoints on Ray: {on_ray:.2f} episodes/min ({ray_vs_local:.2f}x local workers beside it; Ray started in "
-              f"{ray_start_s:.1f} s); same episodes: {ray_identical}")
+        print(f"2 endpoints on Ray: {on_ray:.2f} episodes/min ({ray_vs_local:.2f}x local workers beside it; "
+              f"Ray started in {ray_start_s:.1f} s); same episodes: {ray_identical}")
     print(json.dumps({
         "episodes": args.episodes, "workers": args.workers, "cpu_count": os.cpu_count(),
         "episodes_per_min_1_endpoint": round(one, 3), "episodes_per_min_2_endpoints": round(two, 3),
