@@ -79,8 +79,7 @@ def binding(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tr
 
     bundle = planner.bundle
     tokenizer = bundle.processor.tokenizer
-    collator = Collator(bundle.processor, bundle.visual_thought_ids, k=bundle.num_latent_tokens,
-                        prompt_style=bundle.prompt_style, prompt_template=bundle.prompt_template)
+    collator = Collator.of(bundle)
     top1, p_held, chance, chance_goal = [], [], [], []
     for example in tqdm(examples, desc="binding", disable=not progress, dynamic_ncols=True):
         record = example.record

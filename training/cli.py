@@ -7,6 +7,7 @@
     python -m training evaluate --checkpoint checkpoints/apivot-tiny --data data/dev/containment --limit 200
     python -m training probe --checkpoint checkpoints/apivot-tiny --data data/dev/containment-always --limit 100
     python -m training binding --checkpoint checkpoints/apivot-tiny --data data/dev/containment-id --limit 120
+    python -m training placing --checkpoint checkpoints/apivot-tiny --data data/dev/containment-id --limit 120
 
 Exit codes: 0 done (or stages left for a later --stage), 2 a config, dataset or base model that cannot be used,
 130 stopped by SIGINT/SIGTERM after saving (run the same command again to resume), 1 anything else.
@@ -192,6 +193,29 @@ def binding(
     """Binding probe: teacher-forced, does the checkpoint name the held object among the scene's (one JSON object)."""
     from .binding import binding as run_binding
     from .binding import held_object
+
+    _held_object_probe(run_binding, held_object, checkpoint, data, limit, torch_threads, progress)
+
+
+@app.command()
+def placing(
+    checkpoint: Annotated[Path, typer.Option(help="A model checkpoint folder.")],
+    data: Annotated[List[Path], typer.Option(help="Dataset folder of mid-episode examples (repeatable).")],
+    limit: Annotated[Optional[int], typer.Option(help="Examples with an object held, spread evenly over the data.")] = None,
+    torch_threads: Annotated[Optional[int], typer.Option(help="CPU threads of torch.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Place probe: teacher-forced, the digits of the held object's place point against the reference and against
+    copying the target's listed point (one JSON object)."""
+    from .binding import held_object
+    from .placing import placing as run_placing
+
+    _held_object_probe(run_placing, held_object, checkpoint, data, limit, torch_threads, progress)
+
+
+def _held_object_probe(run, held_object, checkpoint: Path, data: List[Path], limit: Optional[int],
+                       torch_threads: Optional[int], progress: bool) -> None:
+    """A teacher-forced probe over the examples whose facts hold an object; exit 2 with the reason on bad input."""
     from .data import DataError
     from .evaluate import load_dataset_examples, select
 
@@ -203,7 +227,7 @@ def binding(
     try:
         held = [e for e in load_dataset_examples(data) if held_object(e.record.constraints) is not None]
         planner = load_planner(checkpoint)
-        report = run_binding(planner, select(held, limit), checkpoint=str(checkpoint), progress=progress)
+        report = run(planner, select(held, limit), checkpoint=str(checkpoint), progress=progress)
     except (DataError, ManifestError, ModelLoadError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(report.to_json())

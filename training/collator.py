@@ -89,6 +89,12 @@ class Collator:
             raise DataError(f"the tokenizer has no {END_OF_TURN!r} token to end the assistant turn with")
         self.pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else self.end_id
 
+    @classmethod
+    def of(cls, bundle) -> "Collator":
+        """The collator of a loaded planner's bundle: its tokenizer, spans, prompt style and template, no targets."""
+        return cls(bundle.processor, bundle.visual_thought_ids, k=bundle.num_latent_tokens,
+                   prompt_style=bundle.prompt_style, prompt_template=bundle.prompt_template)
+
     # ---- one example ---------------------------------------------------------------------------------------------
     def prompt_batch(self, example: TrainingExample):
         """The processor's output for the user turn: exactly what the runtime prefills (a perception example's

@@ -108,8 +108,7 @@ def probe(planner, examples: Sequence, *, checkpoint: str, pool: int = 32, progr
     bundle = planner.bundle
     if bundle.f_phi is None:
         raise ValueError(f"{checkpoint}: the checkpoint has no projection head f_phi to probe")
-    collator = Collator(bundle.processor, bundle.visual_thought_ids, k=bundle.num_latent_tokens,
-                        prompt_style=bundle.prompt_style, prompt_template=bundle.prompt_template)
+    collator = Collator.of(bundle)
     predicted, images = [], []
     used = 0
     for example in tqdm(examples, desc="probe", disable=not progress, dynamic_ncols=True):

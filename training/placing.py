@@ -1,0 +1,151 @@
+"""The place probe: where does the checkpoint put the object it holds, read digit by digit?
+
+The closed loop's failing step is a place (docs/training.md): the object is named right and the point misses, on a
+neighbour, a rim or outside the container. Decoding says only that it missed; this reads the point teacher-forced,
+one forward pass per example whose answer starts with a place: at each digit of the reference ``u, v`` the model's
+most likely digit, the rest of the number given. Tokenizers of this project write a number one digit a token.
+
+- ``lead_top1``: the share whose leading digits of u and v are both right (the 100-unit cell of the image: which
+  container, which side of it); ``u_lead_top1`` and ``v_lead_top1`` apart;
+- ``error_median``: the median distance (units, 0-1000) from the reference point to the point its argmax digits spell;
+  ``within_margin``: the share within ``MARGIN`` of it, the room on every side that datagen's reference spots have
+  (``sim_harness.datagen.clearance``), so a point that near lands where the reference does;
+- ``off_target``: the share whose spelled point is farther than ``REACH`` from the target's listed point, where no
+  reference spot is (the wrong container, or the wrong side of the scene);
+- ``copy_error_median`` / ``copy_within_margin``: the same for the target's listed point in the object list, what a
+  planner that copies the coordinates scores, and ``copy_lead_top1`` its leading digits.
+
+    python -m training placing --checkpoint runs/exp/d1 --data data/dev/containment-id --limit 120
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import statistics
+from dataclasses import asdict, dataclass
+from typing import Optional, Sequence
+
+import torch
+
+from .collator import END_OF_TURN, Collator, answer_offset, model_inputs
+
+MARGIN = 36.0  # units; ClearanceSearch.enough, the room a reference spot has on every side
+REACH = 128.0  # units; ClearanceSearch.radius, how far from the target's listed point a reference spot can be
+FIRST_ACTION = re.compile(r"\b(open|pick|place)\(")
+PLACE = re.compile(r"place\(\s*(\w+)\s*,\s*(\w+)\s*,\s*(\d+)\s*,\s*(\d+)\s*\)")
+DIGITS = "0123456789"
+
+
+@dataclass
+class PlacingReport:
+    checkpoint: str
+    examples: int
+    lead_top1: float
+    u_lead_top1: float
+    v_lead_top1: float
+    error_median: float
+    within_margin: float
+    off_target: float
+    copy_lead_top1: float
+    copy_error_median: float
+    copy_within_margin: float
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+
+@dataclass(frozen=True)
+class PlaceSpan:
+    """The answer's first action when it is a place: its target and the character spans of its u and v digits."""
+
+    target: str
+    u: tuple[int, int]
+    v: tuple[int, int]
+
+
+def first_place(trace: str, answer_at: int) -> Optional[PlaceSpan]:
+    """The answer's first action (from ``answer_at``, where ``<answer>`` or ``Answer:`` begins) when it is a place
+    with a point, else None."""
+    first = FIRST_ACTION.search(trace, answer_at) if answer_at >= 0 else None
+    match = PLACE.match(trace, first.start()) if first is not None else None
+    if match is None:
+        return None
+    return PlaceSpan(target=match.group(2), u=match.span(3), v=match.span(4))
+
+
+def digit_positions(offsets: Sequence[tuple[int, int]], span: tuple[int, int]) -> list[int]:
+    """Token indices of the characters of ``span``, one token a digit; ValueError when a token holds several."""
+    positions = []
+    for char in range(*span):
+        hits = [i for i, (start, end) in enumerate(offsets) if start <= char < end]
+        if len(hits) != 1 or offsets[hits[0]] != (char, char + 1):
+            raise ValueError("the tokenizer merges the digits of a number; the probe reads one digit a token")
+        positions.append(hits[0])
+    return positions
+
+
+def leading_digit_agrees(a: float, b: float) -> bool:
+    """Whether two coordinates fall in the same 100-unit cell (the leading digit of a 3-digit number)."""
+    return int(a) // 100 == int(b) // 100
+
+
+def place_digits(collator: Collator, example, encoded) -> Optional[tuple[PlaceSpan, list[list[int]]]]:
+    """The reference answer's first place and the positions in ``encoded.input_ids`` of its u and v digits (one list
+    each, in order); None when the answer does not begin with a place onto a listed object."""
+    record = example.record
+    place = first_place(record.trace, answer_offset(record.trace, collator.prompt_style))
+    if place is None or place.target not in {o.name for o in record.objects}:
+        return None
+    offsets = collator.tokenizer(record.trace + END_OF_TURN, add_special_tokens=False,
+                                 return_offsets_mapping=True)["offset_mapping"]
+    return place, [[encoded.prompt_length + i for i in digit_positions(offsets, span)] for span in (place.u, place.v)]
+
+
+@torch.inference_mode()
+def placing(planner, examples: Sequence, *, checkpoint: str, progress: bool = True) -> PlacingReport:
+    """The probe over the examples whose reference answer begins with a place."""
+    from tqdm.auto import tqdm
+
+    bundle = planner.bundle
+    tokenizer = bundle.processor.tokenizer
+    collator = Collator.of(bundle)
+    digit_ids = [tokenizer.convert_tokens_to_ids(d) for d in DIGITS]
+    if any(i is None or i == tokenizer.unk_token_id for i in digit_ids):
+        raise ValueError(f"{checkpoint}: the tokenizer has no single-digit tokens; the probe reads one digit a token")
+    lead_u, lead_v, errors, off_target, copy_lead, copy_errors = ([] for _ in range(6))
+    for example in tqdm(examples, desc="placing", disable=not progress, dynamic_ncols=True):
+        if example.is_perception:
+            continue
+        encoded = collator.encode(example)
+        found = place_digits(collator, example, encoded)
+        if found is None:
+            continue
+        place, positions = found
+        logits = bundle.model(**model_inputs(collator.collate([encoded]))).logits[0]  # [L, V]
+        reference = [int(example.record.trace[a:b]) for a, b in (place.u, place.v)]
+        predicted = []
+        for at in positions:
+            best = logits[[p - 1 for p in at]][:, digit_ids].argmax(dim=-1).tolist()  # [digits of the number]
+            predicted.append(int("".join(DIGITS[b] for b in best)))
+        listed = next(o.point for o in example.record.objects if o.name == place.target)
+        lead_u.append(leading_digit_agrees(predicted[0], reference[0]))
+        lead_v.append(leading_digit_agrees(predicted[1], reference[1]))
+        errors.append(math.dist(predicted, reference))
+        off_target.append(math.dist(predicted, listed) > REACH)
+        copy_lead.append(leading_digit_agrees(listed[0], reference[0]) and leading_digit_agrees(listed[1], reference[1]))
+        copy_errors.append(math.dist(listed, reference))
+    if not errors:
+        raise ValueError(f"{checkpoint}: no example's answer begins with a place; give mid-episode states with an "
+                         "object held")
+    n = len(errors)
+    return PlacingReport(
+        checkpoint=checkpoint, examples=n,
+        lead_top1=sum(u and v for u, v in zip(lead_u, lead_v)) / n,
+        u_lead_top1=sum(lead_u) / n, v_lead_top1=sum(lead_v) / n,
+        error_median=statistics.median(errors), within_margin=sum(e <= MARGIN for e in errors) / n,
+        off_target=sum(off_target) / n,
+        copy_lead_top1=sum(copy_lead) / n, copy_error_median=statistics.median(copy_errors),
+        copy_within_margin=sum(e <= MARGIN for e in copy_errors) / n,
+    )
