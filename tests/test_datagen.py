@@ -231,6 +231,28 @@ def test_variants_are_written_from_the_same_simulation(dataset, tmp_path):
         write_variant(tmp_path / "always", dataset, VariantConfig())
 
 
+def test_restated_points_are_the_targets_listed_points_and_change_nothing_else(dataset, tmp_path):
+    plain = write_variant(dataset, tmp_path / "plain", VariantConfig(modality=ModalityPolicy("text")))
+    stats = write_variant(dataset, tmp_path / "restated", VariantConfig(modality=ModalityPolicy("text"),
+                                                                          restate_points=True))
+    assert stats["modality"]["restate_points"] is True and plain["modality"]["restate_points"] is False
+    restated_steps = 0
+    for before, after in zip(examples_of(tmp_path / "plain"), examples_of(tmp_path / "restated"), strict=True):
+        assert (after.id, after.plan, after.steps) == (before.id, before.plan, before.steps)
+        listed = {o.name: o.point for o in after.objects}
+        sentences = [f" Target {s.target}: [{round(listed[s.target][0])}, {round(listed[s.target][1])}]."
+                     for s in after.steps if s.target in listed]
+        trace, at = after.trace, 0
+        for sentence in sentences:  # in step order
+            at = trace.index(sentence, at)
+            trace = trace[:at] + trace[at + len(sentence):]
+        assert trace == before.trace
+        names = [o.name for o in after.objects]
+        assert parse_output(after.trace, names, style="text").actions == [parse_line(x, names) for x in after.plan]
+        restated_steps += len(sentences)
+    assert restated_steps > 0
+
+
 @pytest.mark.slow
 def test_the_adaptive_share_lands_within_three_points_on_200_examples(tmp_path):
     # The same pipeline at 64 px: the annotations and thresholds do not depend on the image size.

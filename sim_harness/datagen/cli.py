@@ -99,6 +99,9 @@ def variant(
     tokenizer: Annotated[
         Optional[Path], typer.Option(help="Folder with a tokenizer.json for token counts (default: checkpoints/tiny-random).")
     ] = None,
+    restate_points: Annotated[
+        bool, typer.Option(help="End each step's text with its target's listed point, as the object list writes it.")
+    ] = False,
 ) -> None:
     """Write another modality variant of a generated dataset without simulating again (images are linked)."""
     try:
@@ -115,7 +118,8 @@ def variant(
         draws_seed = read_settings(src)["seed"] if seed is None else seed
         chosen = {key: value for key, value in (("share", share), ("p", p)) if value is not None}
         policy = ModalityPolicy(strategy=modality, threshold=threshold, seed=draws_seed, **chosen)  # type: ignore[arg-type]
-        config = VariantConfig(modality=policy, k=k, expander=expander, llm=llm, tokenizer=tokenizer)  # type: ignore[arg-type]
+        config = VariantConfig(modality=policy, k=k, expander=expander, llm=llm, tokenizer=tokenizer,  # type: ignore[arg-type]
+                               restate_points=restate_points)
         stats = write_variant(src, out, config, n=n)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))

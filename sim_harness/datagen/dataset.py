@@ -26,7 +26,7 @@ from pydantic import TypeAdapter, ValidationError
 from apivot_client.task_language import parse_goal
 from sim_harness.evaluation.runner import git_state
 
-from .examples import ExampleSlice, build_example, slices, step_views
+from .examples import ExampleSlice, build_example, restate_target_points, slices, step_views
 from .expand import Expander, TemplateExpander
 from .llm_expand import LLMExpander, LLMExpanderConfig
 from .modality import ModalityPolicy, assign, eligible, threshold_for_share
@@ -138,6 +138,7 @@ class VariantConfig:
     expander: Literal["deterministic", "llm"] = "deterministic"
     llm: Optional[LLMExpanderConfig] = None
     tokenizer: Optional[Path] = None  # default: checkpoints/tiny-random when present, else whitespace tokens
+    restate_points: bool = False  # each step's text ends with its target's listed point (examples.restate_target_points)
 
     def __post_init__(self) -> None:
         if not 1 <= self.k <= 256:
@@ -228,10 +229,12 @@ def write_variant(src: Path, out: Path, config: VariantConfig, *, n: Optional[in
     texts = expander.expand_all(
         [(p.id, parse_goal(p.demo.goal), step_views(p, vt), style) for p, vt in zip(pieces, labels)]
     )
+    if config.restate_points:
+        texts = [restate_target_points(p, tx) for p, tx in zip(pieces, texts)]
     examples = [build_example(p, vt, tx, style=style, k=config.k) for p, vt, tx in zip(pieces, labels, texts)]
     write_atomic(out / EXAMPLES, "".join(ex.model_dump_json() + "\n" for ex in examples))
 
-    modality: dict[str, Any] = {"strategy": policy.strategy}
+    modality: dict[str, Any] = {"strategy": policy.strategy, "restate_points": config.restate_points}
     if policy.strategy == "adaptive":
         modality.update(target_share=None if policy.threshold is not None else policy.share, threshold=threshold)
     if policy.strategy == "random":

@@ -127,5 +127,21 @@ def check_trace(
         raise TraceCheckError("the steps' visual thoughts do not parse back as written")
 
 
+def restate_target_points(piece: ExampleSlice, texts: Sequence[str]) -> list[str]:
+    """Each step's text with its target's listed point appended as the prompt's object list writes it
+    (``Target minifridge_1: [219, 540].``), where the step has a target in the start state's object list.
+
+    Why: a place's point is the target's listed point or a spot near it, and the tiny planners do not learn to read
+    it from the prompt (``training placing``); restated in the trace, the same name and bracket precede the digits
+    as in the object list, so writing them is a copy of the tokens that followed the last time."""
+    start = next(s for s in piece.demo.states if s.t == piece.t)
+    points = {o.name: o.point for o in start.objects}  # the prompt's object list
+    out = []
+    for subgoal, text in zip(piece.subgoals, texts):
+        point = points.get(subgoal.target) if subgoal.target else None
+        out.append(text if point is None else f"{text} Target {subgoal.target}: [{round(point[0])}, {round(point[1])}].")
+    return out
+
+
 def step_views(piece: ExampleSlice, visual_thoughts: Sequence[bool]) -> list[StepView]:
     return [StepView(s, vt, held) for s, vt, held in zip(piece.subgoals, visual_thoughts, piece.held)]
