@@ -12,7 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from training.placing import MARGIN, REACH, digit_positions, first_place, leading_digit_agrees
+from training.placing import (
+    MARGIN,
+    REACH,
+    PlaceReading,
+    digit_positions,
+    first_place,
+    leading_digit_agrees,
+    summarize,
+)
 
 from test_training_common import run_cli, training_data  # noqa: F401 (fixture)
 
@@ -40,6 +48,24 @@ def test_digit_positions_need_one_token_a_digit():
 def test_leading_digits_compare_the_hundred_unit_cell():
     assert leading_digit_agrees(851, 899) and leading_digit_agrees(5, 99)
     assert not leading_digit_agrees(899, 900) and not leading_digit_agrees(219, 819)
+
+
+def test_the_report_scores_constructed_readings_against_the_reference_and_the_listed_point():
+    listed = (500.0, 500.0)
+    readings = [
+        PlaceReading(predicted=(536, 500), reference=(500, 500), listed=listed),  # exactly MARGIN away, same cell
+        PlaceReading(predicted=(628, 500), reference=(500, 500), listed=listed),  # exactly REACH from its target
+        PlaceReading(predicted=(100, 500), reference=(600, 500), listed=listed),  # the other side, far off
+        PlaceReading(predicted=(599, 437), reference=(600, 437), listed=listed),  # 1 unit off, but in the next cell
+    ]
+    report = summarize(readings, checkpoint="c")
+    assert report.examples == 4
+    assert report.within_margin == 0.5 and report.off_target == 0.25
+    assert report.error_median == pytest.approx((36 + 128) / 2)
+    assert (report.u_lead_top1, report.v_lead_top1, report.lead_top1) == (0.25, 1.0, 0.25)
+    assert report.copy_error_median == pytest.approx((0 + 100) / 2)
+    assert report.copy_within_margin == 0.5 and report.copy_lead_top1 == 0.5
+    assert json.loads(report.to_json())["off_target"] == 0.25
 
 
 def _first_places(folder: Path) -> list[tuple[list[int], list[float]]]:

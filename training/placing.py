@@ -103,6 +103,37 @@ def place_digits(collator: Collator, example, encoded) -> Optional[tuple[PlaceSp
     return place, [[encoded.prompt_length + i for i in digit_positions(offsets, span)] for span in (place.u, place.v)]
 
 
+@dataclass(frozen=True)
+class PlaceReading:
+    """One held state read: the point the argmax digits spell, the reference point, the target's listed point."""
+
+    predicted: tuple[int, int]
+    reference: tuple[int, int]
+    listed: tuple[float, float]
+
+
+def summarize(readings: Sequence[PlaceReading], *, checkpoint: str) -> PlacingReport:
+    """The report over the readings (at least one)."""
+    def share(flags) -> float:
+        return sum(flags) / len(readings)
+
+    def same_cell(a, b) -> bool:
+        return leading_digit_agrees(a[0], b[0]) and leading_digit_agrees(a[1], b[1])
+
+    errors = [math.dist(r.predicted, r.reference) for r in readings]
+    copy_errors = [math.dist(r.listed, r.reference) for r in readings]
+    return PlacingReport(
+        checkpoint=checkpoint, examples=len(readings),
+        lead_top1=share(same_cell(r.predicted, r.reference) for r in readings),
+        u_lead_top1=share(leading_digit_agrees(r.predicted[0], r.reference[0]) for r in readings),
+        v_lead_top1=share(leading_digit_agrees(r.predicted[1], r.reference[1]) for r in readings),
+        error_median=statistics.median(errors), within_margin=share(e <= MARGIN for e in errors),
+        off_target=share(math.dist(r.predicted, r.listed) > REACH for r in readings),
+        copy_lead_top1=share(same_cell(r.listed, r.reference) for r in readings),
+        copy_error_median=statistics.median(copy_errors), copy_within_margin=share(e <= MARGIN for e in copy_errors),
+    )
+
+
 @torch.inference_mode()
 def placing(planner, examples: Sequence, *, checkpoint: str, progress: bool = True) -> PlacingReport:
     """The probe over the examples whose reference answer begins with a place."""
@@ -114,7 +145,7 @@ def placing(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tr
     digit_ids = [tokenizer.convert_tokens_to_ids(d) for d in DIGITS]
     if any(i is None or i == tokenizer.unk_token_id for i in digit_ids):
         raise ValueError(f"{checkpoint}: the tokenizer has no single-digit tokens; the probe reads one digit a token")
-    lead_u, lead_v, errors, off_target, copy_lead, copy_errors = ([] for _ in range(6))
+    readings = []
     for example in tqdm(examples, desc="placing", disable=not progress, dynamic_ncols=True):
         if example.is_perception:
             continue
@@ -124,28 +155,14 @@ def placing(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tr
             continue
         place, positions = found
         logits = bundle.model(**model_inputs(collator.collate([encoded]))).logits[0]  # [L, V]
-        reference = [int(example.record.trace[a:b]) for a, b in (place.u, place.v)]
         predicted = []
         for at in positions:
             best = logits[[p - 1 for p in at]][:, digit_ids].argmax(dim=-1).tolist()  # [digits of the number]
             predicted.append(int("".join(DIGITS[b] for b in best)))
         listed = next(o.point for o in example.record.objects if o.name == place.target)
-        lead_u.append(leading_digit_agrees(predicted[0], reference[0]))
-        lead_v.append(leading_digit_agrees(predicted[1], reference[1]))
-        errors.append(math.dist(predicted, reference))
-        off_target.append(math.dist(predicted, listed) > REACH)
-        copy_lead.append(leading_digit_agrees(listed[0], reference[0]) and leading_digit_agrees(listed[1], reference[1]))
-        copy_errors.append(math.dist(listed, reference))
-    if not errors:
+        reference = tuple(int(example.record.trace[a:b]) for a, b in (place.u, place.v))
+        readings.append(PlaceReading(tuple(predicted), reference, (listed[0], listed[1])))
+    if not readings:
         raise ValueError(f"{checkpoint}: no example's answer begins with a place; give mid-episode states with an "
                          "object held")
-    n = len(errors)
-    return PlacingReport(
-        checkpoint=checkpoint, examples=n,
-        lead_top1=sum(u and v for u, v in zip(lead_u, lead_v)) / n,
-        u_lead_top1=sum(lead_u) / n, v_lead_top1=sum(lead_v) / n,
-        error_median=statistics.median(errors), within_margin=sum(e <= MARGIN for e in errors) / n,
-        off_target=sum(off_target) / n,
-        copy_lead_top1=sum(copy_lead) / n, copy_error_median=statistics.median(copy_errors),
-        copy_within_margin=sum(e <= MARGIN for e in copy_errors) / n,
-    )
+    return summarize(readings, checkpoint=checkpoint)
