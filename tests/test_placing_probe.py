@@ -36,6 +36,7 @@ def test_the_first_answer_action_is_read_when_it_is_a_place_and_never_from_the_r
     assert APIVOT_TRACE[slice(*place.u)] == "851" and APIVOT_TRACE[slice(*place.v)] == "61"
     assert first_place(TEXT_TRACE, TEXT_TRACE.index("Answer:")) is None  # its first action is an open
     assert first_place(APIVOT_TRACE, -1) is None  # no answer section
+    assert first_place("<answer>\nplace(bowl_2, box_1, 5, 6)\n</answer>", 0).target == "box_1"  # at the very start
 
 
 def test_digit_positions_need_one_token_a_digit():
@@ -56,16 +57,18 @@ def test_the_report_scores_constructed_readings_against_the_reference_and_the_li
         PlaceReading(predicted=(536, 500), reference=(500, 500), listed=listed),  # exactly MARGIN away, same cell
         PlaceReading(predicted=(628, 500), reference=(500, 500), listed=listed),  # exactly REACH from its target
         PlaceReading(predicted=(100, 500), reference=(600, 500), listed=listed),  # the other side, far off
-        PlaceReading(predicted=(599, 437), reference=(600, 437), listed=listed),  # 1 unit off, but in the next cell
+        PlaceReading(predicted=(599, 537), reference=(600, 537), listed=listed),  # 1 unit off, but in the next cell
     ]
     report = summarize(readings, checkpoint="c")
-    assert report.examples == 4
+    assert report.checkpoint == "c" and report.examples == 4
     assert report.within_margin == 0.5 and report.off_target == 0.25
     assert report.error_median == pytest.approx((36 + 128) / 2)
     assert (report.u_lead_top1, report.v_lead_top1, report.lead_top1) == (0.25, 1.0, 0.25)
     assert report.copy_error_median == pytest.approx((0 + 100) / 2)
     assert report.copy_within_margin == 0.5 and report.copy_lead_top1 == 0.5
     assert json.loads(report.to_json())["off_target"] == 0.25
+    edge = summarize([PlaceReading(predicted=(0, 0), reference=(536, 500), listed=listed)], checkpoint="c")
+    assert edge.copy_within_margin == 1.0 and edge.within_margin == 0.0 and edge.off_target == 1.0
 
 
 def _first_places(folder: Path) -> list[tuple[list[int], list[float]]]:
