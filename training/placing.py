@@ -29,10 +29,13 @@ from typing import Optional, Sequence
 
 import torch
 
+from sim_harness.datagen.clearance import ClearanceSearch
+
 from .collator import END_OF_TURN, Collator, answer_offset, model_inputs
 
-MARGIN = 36.0  # units; ClearanceSearch.enough, the room a reference spot has on every side
-REACH = 128.0  # units; ClearanceSearch.radius, how far from the target's listed point a reference spot can be
+_REFERENCE_SPOTS = ClearanceSearch()  # how datagen chose the reference places the probe reads against
+MARGIN = _REFERENCE_SPOTS.enough  # units: the room a reference spot has on every side
+REACH = _REFERENCE_SPOTS.radius  # units: how far from the target's listed point a reference spot can be
 FIRST_ACTION = re.compile(r"\b(open|pick|place)\(")
 PLACE = re.compile(r"place\(\s*(\w+)\s*,\s*(\w+)\s*,\s*(\d+)\s*,\s*(\d+)\s*\)")
 DIGITS = "0123456789"

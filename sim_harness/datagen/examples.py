@@ -31,6 +31,11 @@ class ExampleSlice:
     def plan(self) -> list[str]:
         return self.demo.plan[self.t :]
 
+    @property
+    def start(self) -> StateRecord:
+        """The state the example starts from: its observation and the prompt's object list."""
+        return next(s for s in self.demo.states if s.t == self.t)
+
 
 def example_id(suite: str, seed: int, index: int, t: int) -> str:
     return f"{suite.replace('/', '-')}-s{seed}-i{index:05d}-t{t:02d}"
@@ -60,7 +65,7 @@ def build_example(
     """The example record, its trace rendered by the planner's own grammar and checked by its own parser."""
     demo, t = piece.demo, piece.t
     states = {s.t: s for s in demo.states}
-    start: StateRecord = states[t]
+    start = piece.start
     steps = [
         ExampleStep(
             subgoal=s.kind,
@@ -134,8 +139,7 @@ def restate_target_points(piece: ExampleSlice, texts: Sequence[str]) -> list[str
     Why: a place's point is the target's listed point or a spot near it, and the tiny planners do not learn to read
     it from the prompt (``training placing``); restated in the trace, the same name and bracket precede the digits
     as in the object list, so writing them is a copy of the tokens that followed the last time."""
-    start = next(s for s in piece.demo.states if s.t == piece.t)
-    points = {o.name: o.point for o in start.objects}  # the prompt's object list
+    points = {o.name: o.point for o in piece.start.objects}  # the prompt's object list
     out = []
     for subgoal, text in zip(piece.subgoals, texts):
         point = points.get(subgoal.target) if subgoal.target else None
