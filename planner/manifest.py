@@ -50,6 +50,9 @@ class Manifest(BaseModel):
     # What later tokens read at a visual thought's pads (planner.decoding): "none", the pad embedding's own states;
     # "projected", the span fed again with Z = f_phi(H) as the pads' inputs.
     latent_feedback: Literal["none", "projected"] = "none"
+    # Its traces restate each step's target's listed point (planner.prompts.restatement): the runtime writes the
+    # digits from the request's object list once the model opens a restatement.
+    restated_points: bool = False
     # Future images are resized to this square before their encoding into Z_gt (training and the oracle mode).
     visual_target_size: Optional[int] = Field(None, ge=32, le=4096)
     options: dict[str, Any] = Field(default_factory=dict)  # kind-specific settings

@@ -31,12 +31,13 @@ import bisect
 import secrets
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, Optional, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Optional, Sequence
 
 import torch
 from tokenizers.decoders import DecodeStream
 
 from .grammar import ANSWER_CLOSE, STEP_MARK, settled_length, split_output
+from .prompts import RESTATEMENT_OPENED
 from .sequence import CachedSequence, checked_between_layers
 
 if TYPE_CHECKING:
@@ -58,6 +59,9 @@ class DecodeSettings:
     # Decode exactly max_new_tokens: end-of-sequence ids are masked (as generate(min_new_tokens=...) does) and the
     # end of the answer does not stop. For benchmarks of an untrained model; requests always stop.
     ignore_stops: bool = False
+    # name -> the token ids of ``u, v]``, its point as the prompt lists it; set for a checkpoint whose traces restate
+    # their targets' points (planner.json ``restated_points``): after ``Target NAME: [`` the runtime writes them.
+    restated_point_ids: Optional[Mapping[str, tuple[int, ...]]] = None
 
 
 @dataclass
@@ -343,6 +347,18 @@ class DecodeRun:
         marker = STEP_MARK.search(self.text, self.scan_from)
         if marker is not None:
             self._on_step_marker(marker.start(), marker.end())
+        elif self.settings.restated_point_ids:
+            self._complete_restatement()
+
+    def _complete_restatement(self) -> None:
+        """A restatement just opened (``Target NAME: [``, NAME a listed object): write the point's digits as the
+        object list has them, in one chunk. Why the runtime and not the model: the tiny planners learn to open a
+        restatement at the right step, but never copy its digits from the prompt (docs/training.md); the answer
+        reads its point from the restated one."""
+        opened = RESTATEMENT_OPENED.search(self.text, max(0, len(self.text) - 160))
+        ids = self.settings.restated_point_ids.get(opened.group(1)) if opened else None
+        if ids and self._fits(len(ids)) and self._room() >= len(ids):
+            self._feed(list(ids))
 
     def _on_step_marker(self, start: int, end: int) -> None:
         """A ``Step k:`` marker was just completed at chars [start, end)."""

@@ -147,9 +147,33 @@ TEMPLATES: dict[tuple[str, str], str] = {
 }
 
 
+def listed_point(obj: SceneObject) -> tuple[int, int]:
+    """An object's point as the prompt's object list writes it: rounded to integers."""
+    return round(obj.point[0]), round(obj.point[1])
+
+
+def listed_points(objects: Sequence[SceneObject]) -> dict[str, tuple[int, int]]:
+    return {o.name: listed_point(o) for o in objects}
+
+
+def format_point(name: str, point: tuple[int, int]) -> str:
+    return f"{name}: [{point[0]}, {point[1]}]"
+
+
 def format_objects(objects: Sequence[SceneObject]) -> str:
     """The prompt's {object_id_to_points}: one ``name: [x, y]`` line per object, rounded to integers."""
-    return "\n".join(f"{o.name}: [{round(o.point[0])}, {round(o.point[1])}]" for o in objects)
+    return "\n".join(format_point(o.name, listed_point(o)) for o in objects)
+
+
+# A restatement: a step's text ending with its target's listed point, in the object list's own words
+# (``Target minifridge_1: [219, 540].``; ``datagen variant --restate-points``). A checkpoint trained on such traces
+# (planner.json ``restated_points``) has the runtime write the digits after ``Target NAME: [`` from the request's
+# object list (planner.policy): the tiny planners learn where the restatement goes but not to copy its digits.
+RESTATEMENT_OPENED = re.compile(r"Target ([A-Za-z0-9_.\-]+): \[\Z")
+
+
+def restatement(name: str, point: tuple[int, int]) -> str:
+    return f"Target {format_point(name, point)}."
 
 
 CONSTRAINTS_TITLE = "Task Constraints:"

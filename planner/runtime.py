@@ -25,7 +25,7 @@ from .interface import Planner, PlanResult, check_deadline
 from .latent import encode_latent, encode_visual_targets
 from .manifest import Manifest, content_hash
 from .modeling import PlannerModel, SharedBases, load_planner_model
-from .prompts import build_prompt
+from .prompts import build_prompt, listed_points
 
 
 class ModelPlanner(Planner):
@@ -134,6 +134,11 @@ class ModelPlanner(Planner):
             template=self.bundle.prompt_template,  # type: ignore[arg-type]
         )
 
+    def restated_point_ids(self, request: PlanRequest) -> dict[str, tuple[int, ...]]:
+        """The tokens that complete each object's restatement, ``u, v]``, its point as the prompt lists it."""
+        return {name: tuple(self.bundle.tokenizer(f"{u}, {v}]", add_special_tokens=False)["input_ids"])
+                for name, (u, v) in listed_points(request.objects).items()}
+
     @property
     def context_tokens(self) -> int:
         return self.bundle.model.config.text_config.max_position_embeddings
@@ -158,6 +163,7 @@ class ModelPlanner(Planner):
         started = time.perf_counter()
         with self._encode_lock:
             batch = self.decoder.encode_prompt(image, self.prompt(request))
+            restated = self.restated_point_ids(request) if self.manifest.restated_points else None
         check_deadline(deadline, cancelled)
         prompt_tokens, limit = int(batch["input_ids"].shape[1]), self.prompt_token_limit(request)
         if prompt_tokens > limit:  # before any forward: the prefill's cost grows with the square of the length
@@ -167,7 +173,7 @@ class ModelPlanner(Planner):
             )
         oracle_latents = self.oracle_latents(oracle_images) if request.mode == "oracle" else None
         preprocess_ms = (time.perf_counter() - started) * 1e3
-        out = self.decoder.decode(batch, settings_for(request), deadline=deadline, cancelled=cancelled,
+        out = self.decoder.decode(batch, settings_for(request, restated), deadline=deadline, cancelled=cancelled,
                                   oracle_latents=oracle_latents, engine=self.engine, on_event=on_event)
         return self._result(request, out, preprocess_ms)
 
@@ -217,7 +223,7 @@ class ModelPlanner(Planner):
         )
 
 
-def settings_for(request: PlanRequest) -> DecodeSettings:
+def settings_for(request: PlanRequest, restated_point_ids: Optional[dict[str, tuple[int, ...]]] = None) -> DecodeSettings:
     return DecodeSettings(
         mode=request.mode,
         max_new_tokens=request.max_new_tokens,
@@ -225,4 +231,5 @@ def settings_for(request: PlanRequest) -> DecodeSettings:
         temperature=request.temperature,
         top_p=request.top_p,
         seed=request.seed,
+        restated_point_ids=restated_point_ids,
     )

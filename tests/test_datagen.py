@@ -35,6 +35,7 @@ from sim_harness.datagen.modality import ModalityPolicy
 from sim_harness.datagen.records import DemonstrationRecord, ExampleRecord, ExampleStep, example_features
 from sim_harness.datagen.skeleton import PlacementMetrics
 from sim_harness.env import KitchenEnv
+from training.data import DataError, restates_points
 from sim_harness.suites import make_instance
 
 SUITE = "containment/train"
@@ -251,6 +252,10 @@ def test_restated_points_are_the_targets_listed_points_and_change_nothing_else(d
         assert parse_output(after.trace, names, style="text").actions == [parse_line(x, names) for x in after.plan]
         restated_steps += len(sentences)
     assert restated_steps > 0
+    # What a checkpoint trained on them will say in planner.json; a stage mixing the two is refused by name.
+    assert restates_points([tmp_path / "restated"]) and not restates_points([tmp_path / "plain", dataset])
+    with pytest.raises(DataError, match=r"restate their targets' points \(.*restated\) with traces that do not \(.*plain\)"):
+        restates_points([tmp_path / "restated", tmp_path / "plain"])
 
 
 @pytest.mark.slow

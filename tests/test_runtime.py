@@ -35,7 +35,8 @@ CONSTRAINTS = ["minifridge_1 door is closed"]
 # Step 1 has no visual thought, step 2 has two: adaptive reproduces it, always must give each step exactly one.
 REFERENCE = (
     "<think>Step 1: I need to open minifridge_1 first. The key constraint is none. "
-    f"Step 2: Next, bowl_1 must be placed inside minifridge_1. {SPAN} I check the free space again. {SPAN}"
+    f"Step 2: Next, bowl_1 must be placed inside minifridge_1. Target minifridge_1: [700, 300]. {SPAN} "
+    f"I check the free space again. {SPAN}"
     "</think><answer>\nopen(minifridge_1)\npick(bowl_1)\nplace(bowl_1, minifridge_1, 512, 300)\n</answer>"
 )
 PLAN = [
@@ -369,3 +370,31 @@ def test_planner_info_and_warmup(tiny_checkpoint):
         "tiny", "model", "base", K, "apivot")
     assert len(info.hash) == 16 and planner.identity().hash == info.hash
     planner.warmup()
+
+
+def restated_copy(checkpoint, tmp_path):
+    """The checkpoint as one trained on restated traces says it is (planner.json ``restated_points``)."""
+    root = tmp_path / "restated"
+    shutil.copytree(checkpoint, root)
+    manifest = Manifest.load(root)
+    manifest.restated_points = True
+    manifest.save(root)
+    return load_planner(root)
+
+
+def test_the_runtime_writes_a_restated_point_from_the_request(overfit_checkpoint, overfit, tmp_path):
+    restated = restated_copy(overfit_checkpoint, tmp_path)
+    # The point the model memorised is the listed one: writing it changes nothing, tokens and usage included.
+    same = restated.plan(request(), scene_image())
+    assert same.trace == REFERENCE and same.usage == overfit.plan(request(), scene_image()).usage
+    # The fridge listed elsewhere: the restatement has the request's point, rounded as the object list writes it;
+    # the checkpoint that does not restate writes the point it memorised.
+    moved = [OBJECTS[0], SceneObject(name="minifridge_1", point=(640.4, 209.6))]
+    got = restated.plan(request().model_copy(update={"objects": moved}), scene_image())
+    assert "Target minifridge_1: [640, 210]." in got.trace and "[700, 300]" not in got.trace.split("</think>")[0]
+    plain = overfit.plan(request().model_copy(update={"objects": moved}), scene_image())
+    assert "Target minifridge_1: [700, 300]." in plain.trace
+    # An object the request does not list is left to the model.
+    renamed = [OBJECTS[0], SceneObject(name="minifridge_2", point=(640, 210))]
+    other = restated.plan(request().model_copy(update={"objects": renamed}), scene_image())
+    assert "[640, 210]" not in other.trace

@@ -23,7 +23,7 @@ from planner.modeling import stop_token_ids
 from planner.registry import load_planner
 from training.collator import Collator, load_image, model_inputs
 from training.config import StageConfig, TrainConfig
-from training.data import load_examples
+from training.data import DataError, load_examples
 from training.metrics import read_metrics
 from training.model import BaseSource, load_trainee
 from training.train import TrainingError, micro_batch_schedule, run_curriculum
@@ -173,6 +173,26 @@ def test_skipping_a_stage_chains_the_ones_left(tiny_checkpoint, training_data, t
     assert stages == ["1-comprehension", "3-adaptive"]
     assert "stage 3 (adaptive)" in Manifest.load(out / "run" / "stages" / "3-adaptive").notes
     assert {r["stage"] for r in read_metrics(out / "run" / "metrics.jsonl")} == {"comprehension", "adaptive"}
+
+
+def test_a_run_on_restated_traces_says_so_and_a_stage_mixing_them_is_refused(trained_run, tiny_checkpoint,
+                                                                               training_data, tmp_path):
+    restated = tmp_path / "restated"
+    run_cli("sim_harness", "datagen", "variant", "--src", str(training_data["adaptive"].parent / "source"),
+            "--modality", "adaptive", "--restate-points", "--out", str(restated))
+    one_step = {"lr": 5e-3, "batch_size": 1, "grad_accum": 1, "max_steps": 1, "warmup_ratio": 0.0}
+    out = tmp_path / "restated-run"
+    config = tiny_config(tiny_checkpoint, out, training_data, optim=one_step,
+                         stages=[StageConfig(name="adaptive", data=str(restated))])
+    assert run_curriculum(config, progress=False) == out
+    assert Manifest.load(out).restated_points and Manifest.load(out / "run" / "stages" / "1-adaptive").restated_points
+    assert not Manifest.load(trained_run).restated_points
+    mixed = tmp_path / "mixed"
+    config = tiny_config(tiny_checkpoint, mixed, training_data, optim=one_step,
+                         stages=[StageConfig(name="adaptive", data=[str(restated), str(training_data["adaptive"])])])
+    with pytest.raises(DataError, match="mixes traces that restate"):
+        run_curriculum(config, progress=False)
+    assert not (mixed / "run" / "stages").exists() and not (mixed / "planner.json").exists()
 
 
 def test_one_step_of_each_stage_in_bfloat16(tiny_checkpoint, training_data, tmp_path):

@@ -9,6 +9,7 @@ pretraining a base; they have no prompt style and no thoughts.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -53,6 +54,23 @@ def load_examples(folders: Sequence[str | Path], *, prompt_style: str, k: int) -
     if isinstance(folders, (str, Path)):
         folders = [folders]
     return [e for folder in folders for e in _load_folder(Path(folder), prompt_style, k)]
+
+
+def restates_points(folders: Sequence[str | Path]) -> bool:
+    """Whether the folders' traces restate their targets' listed points (``datagen variant --restate-points``, as
+    its stats.json records it); the checkpoint trained on them says so in planner.json. Folders that disagree are
+    an error: the model could not tell which traces the runtime should complete."""
+    said = {}
+    for folder in folders:
+        stats = json.loads((Path(folder) / FINISHED_MARKER).read_text())
+        modality = stats.get("modality")
+        said[str(folder)] = bool(isinstance(modality, dict) and modality.get("restate_points"))
+    if len(set(said.values())) > 1:
+        restated = ", ".join(f for f, r in said.items() if r)
+        plain = ", ".join(f for f, r in said.items() if not r)
+        raise DataError(f"a stage mixes traces that restate their targets' points ({restated}) with traces that do "
+                        f"not ({plain}); generate every folder of the stage with or without --restate-points")
+    return any(said.values())
 
 
 def _load_folder(root: Path, prompt_style: str, k: int) -> list[TrainingExample]:

@@ -436,6 +436,7 @@ def save_stage_result(
     base_model_ref: str,
     processor_ref: Optional[str],
     notes: str,
+    restated_points: bool = False,
 ) -> Path:
     """Write a servable checkpoint folder (planner.json, adapter/ or base/, f_phi) atomically: built under a temp
     name and renamed, so a folder under the final name is always complete.
@@ -466,6 +467,7 @@ def save_stage_result(
         prompt_template=config.prompt_template,
         latent_feedback=config.latent_feedback,
         visual_target_size=config.visual_target_size,
+        restated_points=restated_points,
         notes=notes,
     ).save(tmp)
     write_hashes(tmp)

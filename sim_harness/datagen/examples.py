@@ -8,6 +8,7 @@ from typing import Sequence
 
 from apivot_client.models import Action, InvalidAction
 from planner.grammar import PromptStyle, ReferenceStep, parse_action_line, parse_output, render_trace
+from planner.prompts import listed_points, restatement
 
 from .expand import StepView
 from .records import DemonstrationRecord, ExampleRecord, ExampleStep, StateRecord
@@ -139,11 +140,11 @@ def restate_target_points(piece: ExampleSlice, texts: Sequence[str]) -> list[str
     Why: a place's point is the target's listed point or a spot near it, and the tiny planners do not learn to read
     it from the prompt (``training placing``); restated in the trace, the same name and bracket precede the digits
     as in the object list, so writing them is a copy of the tokens that followed the last time."""
-    points = {o.name: o.point for o in piece.start.objects}  # the prompt's object list
+    points = listed_points(piece.start.objects)  # the prompt's object list
     out = []
     for subgoal, text in zip(piece.subgoals, texts):
         point = points.get(subgoal.target) if subgoal.target else None
-        out.append(text if point is None else f"{text} Target {subgoal.target}: [{round(point[0])}, {round(point[1])}].")
+        out.append(text if point is None else f"{text} {restatement(subgoal.target, point)}")
     return out
 
 
