@@ -192,6 +192,8 @@ def test_a_run_on_restated_traces_says_so_and_a_stage_mixing_them_is_refused(tra
                          stages=[StageConfig(name="adaptive", data=[str(restated), str(training_data["adaptive"])])])
     with pytest.raises(DataError, match="mixes traces that restate"):
         run_curriculum(config, progress=False)
+    # refused before a step: no metrics, no stage, no checkpoint
+    assert not (mixed / "run" / "metrics.jsonl").exists()
     assert not (mixed / "run" / "stages").exists() and not (mixed / "planner.json").exists()
 
 
