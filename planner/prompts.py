@@ -157,7 +157,12 @@ def listed_points(objects: Sequence[SceneObject]) -> dict[str, tuple[int, int]]:
 
 
 def format_point(name: str, point: tuple[int, int]) -> str:
-    return f"{name}: [{point[0]}, {point[1]}]"
+    return f"{name}: [{restatement_completion(point)}"
+
+
+def restatement_completion(point: tuple[int, int]) -> str:
+    """What follows ``NAME: [`` where the object list (or a restatement) writes a point: the part the runtime writes."""
+    return f"{point[0]}, {point[1]}]"
 
 
 def format_objects(objects: Sequence[SceneObject]) -> str:

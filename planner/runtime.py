@@ -25,7 +25,7 @@ from .interface import Planner, PlanResult, check_deadline
 from .latent import encode_latent, encode_visual_targets
 from .manifest import Manifest, content_hash
 from .modeling import PlannerModel, SharedBases, load_planner_model
-from .prompts import build_prompt, listed_points
+from .prompts import build_prompt, listed_points, restatement_completion
 
 
 class ModelPlanner(Planner):
@@ -136,8 +136,9 @@ class ModelPlanner(Planner):
 
     def restated_point_ids(self, request: PlanRequest) -> dict[str, tuple[int, ...]]:
         """The tokens that complete each object's restatement, ``u, v]``, its point as the prompt lists it."""
-        return {name: tuple(self.bundle.tokenizer(f"{u}, {v}]", add_special_tokens=False)["input_ids"])
-                for name, (u, v) in listed_points(request.objects).items()}
+        encode = self.bundle.tokenizer
+        return {name: tuple(encode(restatement_completion(point), add_special_tokens=False)["input_ids"])
+                for name, point in listed_points(request.objects).items()}
 
     @property
     def context_tokens(self) -> int:

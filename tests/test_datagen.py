@@ -35,8 +35,8 @@ from sim_harness.datagen.modality import ModalityPolicy
 from sim_harness.datagen.records import DemonstrationRecord, ExampleRecord, ExampleStep, example_features
 from sim_harness.datagen.skeleton import PlacementMetrics
 from sim_harness.env import KitchenEnv
-from training.data import DataError, restates_points
 from sim_harness.suites import make_instance
+from training.data import DataError, restates_points
 
 SUITE = "containment/train"
 N = 12
