@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 MANIFEST_NAME = "planner.json"
 FORMAT = "apivot-planner/1"
@@ -53,10 +53,18 @@ class Manifest(BaseModel):
     # Its traces restate each step's target's listed point (planner.prompts.restatement): the runtime writes the
     # digits from the request's object list once the model opens a restatement.
     restated_points: bool = False
+    # ... and goes on with the target's occupants, from the request's facts (planner.prompts.occupants_of).
+    restated_occupants: bool = False
     # Future images are resized to this square before their encoding into Z_gt (training and the oracle mode).
     visual_target_size: Optional[int] = Field(None, ge=32, le=4096)
     options: dict[str, Any] = Field(default_factory=dict)  # kind-specific settings
     notes: Optional[str] = None
+
+    @model_validator(mode="after")
+    def _occupants_extend_a_restatement(self) -> "Manifest":
+        if self.restated_occupants and not self.restated_points:
+            raise ValueError("restated_occupants extends a restated point: it needs restated_points true")
+        return self
 
     @classmethod
     def load(cls, checkpoint_dir: str | Path) -> "Manifest":

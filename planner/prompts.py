@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import re
 import string
-from typing import Literal, Sequence
+from typing import Literal, Optional, Sequence
 
 from apivot_client.models import PRIMITIVE_OPS, PRIMITIVE_SIGNATURES, SceneObject
+from apivot_client.task_language import parse_fact
 
 from .errors import PlanRequestError
 from .grammar import PromptStyle, format_actions_for_prompt
@@ -156,13 +157,30 @@ def listed_points(objects: Sequence[SceneObject]) -> dict[str, tuple[int, int]]:
     return {o.name: listed_point(o) for o in objects}
 
 
+Occupants = Sequence[tuple[str, tuple[int, int]]]
+
+
 def format_point(name: str, point: tuple[int, int]) -> str:
     return f"{name}: [{restatement_completion(point)}"
 
 
-def restatement_completion(point: tuple[int, int]) -> str:
-    """What follows ``NAME: [`` where the object list (or a restatement) writes a point: the part the runtime writes."""
-    return f"{point[0]}, {point[1]}]"
+def restatement_completion(point: tuple[int, int], occupants: Optional[Occupants] = None) -> str:
+    """What follows ``NAME: [`` where the object list (or a restatement) writes a point: the part the runtime writes.
+    With ``occupants`` (a restatement of what is already in or on NAME), their points follow: ``, holding bowl_2:
+    [764, 443]`` or ``, holding nothing``."""
+    text = f"{point[0]}, {point[1]}]"
+    if occupants is None:
+        return text
+    held = ", ".join(format_point(name, p) for name, p in occupants)
+    return f"{text}, holding {held or 'nothing'}"
+
+
+def occupants_of(target: str, objects: Sequence[SceneObject], constraints: Sequence[str]) -> list[tuple[str, tuple[int, int]]]:
+    """What the request's facts put directly inside or on ``target`` (``bowl_2 is inside minifridge_1``), with
+    their listed points, in the object list's order. Objects the list does not have are left out."""
+    facts = [parse_fact(line) for line in constraints]
+    inside = {f.subject for f in facts if f is not None and f.kind in ("inside", "on") and f.other == target}
+    return [(o.name, listed_point(o)) for o in objects if o.name in inside]
 
 
 def format_objects(objects: Sequence[SceneObject]) -> str:
@@ -174,11 +192,14 @@ def format_objects(objects: Sequence[SceneObject]) -> str:
 # (``Target minifridge_1: [219, 540].``; ``datagen variant --restate-points``). A checkpoint trained on such traces
 # (planner.json ``restated_points``) has the runtime write the digits after ``Target NAME: [`` from the request's
 # object list (planner.policy): the tiny planners learn where the restatement goes but not to copy its digits.
+# ``--restate-occupants`` (planner.json ``restated_occupants``) goes on with what the request's facts put in or on the
+# target and their points (``Target minifridge_1: [219, 540], holding bowl_2: [251, 511].``), the runtime writing
+# that part too: where a place must not go is then in the trace, next to where the answer's point is written.
 RESTATEMENT_OPENED = re.compile(r"Target ([A-Za-z0-9_.\-]+): \[\Z")
 
 
-def restatement(name: str, point: tuple[int, int]) -> str:
-    return f"Target {format_point(name, point)}."
+def restatement(name: str, point: tuple[int, int], occupants: Optional[Occupants] = None) -> str:
+    return f"Target {name}: [{restatement_completion(point, occupants)}."
 
 
 CONSTRAINTS_TITLE = "Task Constraints:"

@@ -25,7 +25,7 @@ from .interface import Planner, PlanResult, check_deadline
 from .latent import encode_latent, encode_visual_targets
 from .manifest import Manifest, content_hash
 from .modeling import PlannerModel, SharedBases, load_planner_model
-from .prompts import build_prompt, listed_points, restatement_completion
+from .prompts import build_prompt, listed_points, occupants_of, restatement_completion
 
 
 class ModelPlanner(Planner):
@@ -135,10 +135,16 @@ class ModelPlanner(Planner):
         )
 
     def restated_point_ids(self, request: PlanRequest) -> dict[str, tuple[int, ...]]:
-        """The tokens that complete each object's restatement, ``u, v]``, its point as the prompt lists it."""
+        """The tokens that complete each object's restatement: ``u, v]``, its point as the prompt lists it, then
+        for a checkpoint that restates occupants, what the request's facts put in or on it."""
         encode = self.bundle.tokenizer
-        return {name: tuple(encode(restatement_completion(point), add_special_tokens=False)["input_ids"])
-                for name, point in listed_points(request.objects).items()}
+        occupants = self.manifest.restated_occupants
+        return {
+            name: tuple(encode(restatement_completion(
+                point, occupants_of(name, request.objects, request.constraints) if occupants else None,
+            ), add_special_tokens=False)["input_ids"])
+            for name, point in listed_points(request.objects).items()
+        }
 
     @property
     def context_tokens(self) -> int:

@@ -36,7 +36,7 @@ from sim_harness.datagen.records import DemonstrationRecord, ExampleRecord, Exam
 from sim_harness.datagen.skeleton import PlacementMetrics
 from sim_harness.env import KitchenEnv
 from sim_harness.suites import make_instance
-from training.data import DataError, restates_points
+from training.data import DataError, Restatement, restatement_of
 
 SUITE = "containment/train"
 N = 12
@@ -253,9 +253,35 @@ def test_restated_points_are_the_targets_listed_points_and_change_nothing_else(d
         restated_steps += len(sentences)
     assert restated_steps > 0
     # What a checkpoint trained on them will say in planner.json; a stage mixing the two is refused by name.
-    assert restates_points([tmp_path / "restated"]) and not restates_points([tmp_path / "plain", dataset])
-    with pytest.raises(DataError, match=r"restate their targets' points \(.*restated\) with traces that do not \(.*plain\)"):
-        restates_points([tmp_path / "restated", tmp_path / "plain"])
+    assert restatement_of([tmp_path / "restated"]) == Restatement(points=True)
+    assert restatement_of([tmp_path / "plain", dataset]) == Restatement()
+    with pytest.raises(DataError, match=r"made with --restate-points \(.*restated\) and without it \(.*plain\)"):
+        restatement_of([tmp_path / "restated", tmp_path / "plain"])
+
+
+def test_restated_occupants_go_on_with_what_the_start_states_facts_put_in_the_target(dataset, tmp_path):
+    with pytest.raises(ValueError, match="pass --restate-points too"):
+        VariantConfig(restate_occupants=True)
+    points = write_variant(dataset, tmp_path / "points", VariantConfig(restate_points=True))
+    stats = write_variant(dataset, tmp_path / "occupants", VariantConfig(restate_points=True, restate_occupants=True))
+    assert stats["modality"]["restate_occupants"] is True and points["modality"]["restate_occupants"] is False
+    held_steps = 0
+    for before, after in zip(examples_of(tmp_path / "points"), examples_of(tmp_path / "occupants"), strict=True):
+        listed = {o.name: (round(o.point[0]), round(o.point[1])) for o in after.objects}
+        trace = after.trace
+        for target in dict.fromkeys(s.target for s in after.steps if s.target in listed):
+            inside = [f.split(" is ")[0] for f in after.constraints
+                      if f.endswith(f" is inside {target}") or f.endswith(f" is on {target}")]
+            held = ", ".join(f"{n}: [{listed[n][0]}, {listed[n][1]}]" for n in listed if n in inside) or "nothing"
+            sentence = f"Target {target}: [{listed[target][0]}, {listed[target][1]}]"
+            assert f"{sentence}, holding {held}." in trace
+            trace = trace.replace(f"{sentence}, holding {held}.", f"{sentence}.")
+            held_steps += held != "nothing"
+        assert trace == before.trace
+    assert held_steps > 0
+    assert restatement_of([tmp_path / "occupants"]) == Restatement(points=True, occupants=True)
+    with pytest.raises(DataError, match=r"made with --restate-occupants \(.*occupants\) and without it \(.*points\)"):
+        restatement_of([tmp_path / "occupants", tmp_path / "points"])
 
 
 @pytest.mark.slow

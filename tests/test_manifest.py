@@ -27,6 +27,9 @@ def test_a_missing_or_invalid_manifest_is_a_clear_error(tmp_path):
     (tmp_path / "planner.json").write_text("{not json")
     with pytest.raises(ManifestError):
         Manifest.load(tmp_path)
+    (tmp_path / "planner.json").write_text(json.dumps({"name": "x", "restated_occupants": True}))
+    with pytest.raises(ManifestError, match="restated_occupants .* needs restated_points"):
+        Manifest.load(tmp_path)
 
 
 def test_the_hash_changes_with_any_file_and_with_a_hub_base(tmp_path):

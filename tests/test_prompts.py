@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from apivot_client.models import SceneObject
-from planner.prompts import PromptParseError, build_prompt, parse_prompt
+from planner.prompts import PromptParseError, build_prompt, occupants_of, parse_prompt, restatement, restatement_completion
 
 names = st.from_regex(r"[a-z]{2,9}_[0-9]{1,2}", fullmatch=True)
 points = st.tuples(st.integers(0, 1000), st.integers(0, 1000))
@@ -43,3 +43,18 @@ def test_text_that_is_not_a_template_is_a_prompt_parse_error():
     with pytest.raises(PromptParseError, match="object line"):
         broken = build_prompt("apivot", goal="g", objects=[SceneObject(name="bowl_1", point=(1, 2))])
         parse_prompt(broken.replace("bowl_1: [1, 2]", "bowl_1 at 1, 2"))
+
+
+def test_a_targets_occupants_are_what_the_facts_put_in_or_on_it_in_the_lists_order():
+    scene = [SceneObject(name=n, point=p) for n, p in
+             [("minifridge_1", (700.4, 300.6)), ("jar_1", (710, 320)), ("bowl_1", (120, 640)), ("box_1", (690.5, 280))]]
+    facts = ["minifridge_1 door is open", "box_1 is inside minifridge_1", "bowl_1 is on counter_1",
+             "jar_1 is on minifridge_1", "plate_9 is inside minifridge_1", "the fridge is cold", "bowl_1 is held"]
+    assert occupants_of("minifridge_1", scene, facts) == [("jar_1", (710, 320)), ("box_1", (690, 280))]
+    assert occupants_of("counter_1", scene, facts) == [("bowl_1", (120, 640))]
+    assert occupants_of("bowl_1", scene, facts) == []
+    # The runtime writes what follows the bracket; the restatement is the object list's own format, then a full stop.
+    held = occupants_of("minifridge_1", scene, facts)
+    assert restatement_completion((700, 301), held) == "700, 301], holding jar_1: [710, 320], box_1: [690, 280]"
+    assert restatement("minifridge_1", (700, 301), []) == "Target minifridge_1: [700, 301], holding nothing."
+    assert restatement("minifridge_1", (700, 301)) == "Target minifridge_1: [700, 301]."

@@ -372,12 +372,12 @@ def test_planner_info_and_warmup(tiny_checkpoint):
     planner.warmup()
 
 
-def restated_copy(checkpoint, tmp_path):
-    """The checkpoint as one trained on restated traces says it is (planner.json ``restated_points``)."""
-    root = tmp_path / "restated"
+def restated_copy(checkpoint, tmp_path, *, occupants=False):
+    """The checkpoint as one trained on restated traces says it is (planner.json ``restated_points``, and
+    ``restated_occupants`` with ``occupants``)."""
+    root = tmp_path / ("restated-occupants" if occupants else "restated")
     shutil.copytree(checkpoint, root)
-    manifest = Manifest.load(root)
-    manifest.restated_points = True
+    manifest = Manifest.load(root).model_copy(update={"restated_points": True, "restated_occupants": occupants})
     manifest.save(root)
     return load_planner(root)
 
@@ -398,3 +398,12 @@ def test_the_runtime_writes_a_restated_point_from_the_request(overfit_checkpoint
     renamed = [OBJECTS[0], SceneObject(name="minifridge_2", point=(640, 210))]
     other = restated.plan(request().model_copy(update={"objects": renamed}), scene_image())
     assert "[640, 210]" not in other.trace
+
+
+def test_the_runtime_restates_a_targets_occupants_from_the_requests_facts(overfit_checkpoint, tmp_path):
+    restated = restated_copy(overfit_checkpoint, tmp_path, occupants=True)
+    empty = restated.plan(request(), scene_image())
+    assert "Target minifridge_1: [700, 300], holding nothing" in empty.trace
+    facts = [*CONSTRAINTS, "bowl_1 is inside minifridge_1"]
+    held = restated.plan(request().model_copy(update={"constraints": facts}), scene_image())
+    assert "Target minifridge_1: [700, 300], holding bowl_1: [120, 640]" in held.trace

@@ -179,18 +179,19 @@ def test_a_run_on_restated_traces_says_so_and_a_stage_mixing_them_is_refused(tra
                                                                                training_data, tmp_path):
     restated = tmp_path / "restated"
     run_cli("sim_harness", "datagen", "variant", "--src", str(training_data["adaptive"].parent / "source"),
-            "--modality", "adaptive", "--restate-points", "--out", str(restated))
+            "--modality", "adaptive", "--restate-points", "--restate-occupants", "--out", str(restated))
     one_step = {"lr": 5e-3, "batch_size": 1, "grad_accum": 1, "max_steps": 1, "warmup_ratio": 0.0}
     out = tmp_path / "restated-run"
     config = tiny_config(tiny_checkpoint, out, training_data, optim=one_step,
                          stages=[StageConfig(name="adaptive", data=str(restated))])
     assert run_curriculum(config, progress=False) == out
-    assert Manifest.load(out).restated_points and Manifest.load(out / "run" / "stages" / "1-adaptive").restated_points
-    assert not Manifest.load(trained_run).restated_points
+    for said in (Manifest.load(out), Manifest.load(out / "run" / "stages" / "1-adaptive")):
+        assert said.restated_points and said.restated_occupants
+    assert not Manifest.load(trained_run).restated_points and not Manifest.load(trained_run).restated_occupants
     mixed = tmp_path / "mixed"
     config = tiny_config(tiny_checkpoint, mixed, training_data, optim=one_step,
                          stages=[StageConfig(name="adaptive", data=[str(restated), str(training_data["adaptive"])])])
-    with pytest.raises(DataError, match="mixes traces that restate"):
+    with pytest.raises(DataError, match="mixes traces made with --restate-points"):
         run_curriculum(config, progress=False)
     # refused before a step: no metrics, no stage, no checkpoint
     assert not (mixed / "run" / "metrics.jsonl").exists()

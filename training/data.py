@@ -56,21 +56,35 @@ def load_examples(folders: Sequence[str | Path], *, prompt_style: str, k: int) -
     return [e for folder in folders for e in _load_folder(Path(folder), prompt_style, k)]
 
 
-def restates_points(folders: Sequence[str | Path]) -> bool:
-    """Whether the folders' traces restate their targets' listed points (``datagen variant --restate-points``, as
-    its stats.json records it); the checkpoint trained on them says so in planner.json. Folders that disagree are
-    an error: the model could not tell which traces the runtime should complete."""
-    said = {}
+@dataclass(frozen=True)
+class Restatement:
+    """What the folders' traces restate after each step (``datagen variant --restate-points [--restate-occupants]``):
+    the checkpoint trained on them says so in planner.json, and the runtime writes that part of the trace."""
+
+    points: bool = False  # the target's listed point
+    occupants: bool = False  # and what is in or on the target, with their points
+
+
+_RESTATE_OPTIONS = {"points": "--restate-points", "occupants": "--restate-occupants"}
+
+
+def restatement_of(folders: Sequence[str | Path]) -> Restatement:
+    """The folders' restatement, as their stats.json records it. Folders that disagree are an error: the model
+    could not tell which traces the runtime should complete."""
+    said: dict[str, Restatement] = {}
     for folder in folders:
         stats = json.loads((Path(folder) / FINISHED_MARKER).read_text())
-        modality = stats.get("modality")
-        said[str(folder)] = bool(isinstance(modality, dict) and modality.get("restate_points"))
-    if len(set(said.values())) > 1:
-        restated = ", ".join(f for f, r in said.items() if r)
-        plain = ", ".join(f for f, r in said.items() if not r)
-        raise DataError(f"a stage mixes traces that restate their targets' points ({restated}) with traces that do "
-                        f"not ({plain}); generate every folder of the stage with or without --restate-points")
-    return any(said.values())
+        modality = stats.get("modality") if isinstance(stats.get("modality"), dict) else {}
+        said[str(folder)] = Restatement(points=bool(modality.get("restate_points")),
+                                        occupants=bool(modality.get("restate_occupants")))
+    for part, option in _RESTATE_OPTIONS.items():
+        values = {f: getattr(r, part) for f, r in said.items()}
+        if len(set(values.values())) > 1:
+            restated = ", ".join(f for f, v in values.items() if v)
+            plain = ", ".join(f for f, v in values.items() if not v)
+            raise DataError(f"a stage mixes traces made with {option} ({restated}) and without it ({plain}); "
+                            f"generate every folder of the stage with or without {option}")
+    return next(iter(said.values()), Restatement())
 
 
 def _load_folder(root: Path, prompt_style: str, k: int) -> list[TrainingExample]:

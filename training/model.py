@@ -41,6 +41,7 @@ from planner.modeling import (
 
 from .collator import IGNORE, model_inputs
 from .config import TrainConfig
+from .data import Restatement
 
 ADAPTER_DIR = "adapter"
 BASE_DIR = "base"
@@ -436,7 +437,7 @@ def save_stage_result(
     base_model_ref: str,
     processor_ref: Optional[str],
     notes: str,
-    restated_points: bool = False,
+    restatement: Restatement = Restatement(),
 ) -> Path:
     """Write a servable checkpoint folder (planner.json, adapter/ or base/, f_phi) atomically: built under a temp
     name and renamed, so a folder under the final name is always complete.
@@ -467,7 +468,8 @@ def save_stage_result(
         prompt_template=config.prompt_template,
         latent_feedback=config.latent_feedback,
         visual_target_size=config.visual_target_size,
-        restated_points=restated_points,
+        restated_points=restatement.points,
+        restated_occupants=restatement.occupants,
         notes=notes,
     ).save(tmp)
     write_hashes(tmp)

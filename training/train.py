@@ -48,7 +48,7 @@ from planner.manifest import Manifest, write_hashes
 from .checks import run_stage_checks
 from .collator import Collator
 from .config import StageConfig, TrainConfig
-from .data import TrainingExample, load_examples, restates_points
+from .data import TrainingExample, load_examples, restatement_of
 from .metrics import COMPONENTS, MetricsLog, read_metrics, stage_summary
 from .model import (
     ADAPTER_DIR,
@@ -151,7 +151,7 @@ def run_curriculum(
     examples = {i: load_examples(config.stage_data(s), prompt_style=config.prompt_style, k=config.num_latent_tokens)
                 for i, s in to_train}
     for _, s in to_train:
-        restates_points(config.stage_data(s))  # a stage mixing restated and plain traces fails now, not at its save
+        restatement_of(config.stage_data(s))  # a stage mixing restated and plain traces fails now, not at its save
 
     metrics = MetricsLog(layout.metrics_file, layout.run / "tensorboard") if accelerator.is_main_process else None
     previous: Optional[Path] = None  # the finished result the next stage starts from
@@ -332,7 +332,7 @@ def train_stage(
             trainee, result, config=config, base_model_ref=base_model_ref, processor_ref=processor_ref,
             notes=f"stage {index} ({stage.name}) of run {config.name!r}: {total_steps} steps on "
                   + ", ".join(str(p) for p in config.stage_data(stage)),
-            restated_points=restates_points(config.stage_data(stage)),
+            restatement=restatement_of(config.stage_data(stage)),
         )
         shutil.rmtree(resume_dir, ignore_errors=True)
         summary = stage_summary(read_metrics(layout.metrics_file), stage.name)

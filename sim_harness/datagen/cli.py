@@ -102,6 +102,9 @@ def variant(
     restate_points: Annotated[
         bool, typer.Option(help="End each step's text with its target's listed point, as the object list writes it.")
     ] = False,
+    restate_occupants: Annotated[
+        bool, typer.Option(help="With --restate-points: go on with what the facts put in or on the target, and where.")
+    ] = False,
 ) -> None:
     """Write another modality variant of a generated dataset without simulating again (images are linked)."""
     try:
@@ -119,7 +122,7 @@ def variant(
         chosen = {key: value for key, value in (("share", share), ("p", p)) if value is not None}
         policy = ModalityPolicy(strategy=modality, threshold=threshold, seed=draws_seed, **chosen)  # type: ignore[arg-type]
         config = VariantConfig(modality=policy, k=k, expander=expander, llm=llm, tokenizer=tokenizer,  # type: ignore[arg-type]
-                               restate_points=restate_points)
+                               restate_points=restate_points, restate_occupants=restate_occupants)
         stats = write_variant(src, out, config, n=n)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))

@@ -139,12 +139,15 @@ class VariantConfig:
     llm: Optional[LLMExpanderConfig] = None
     tokenizer: Optional[Path] = None  # default: checkpoints/tiny-random when present, else whitespace tokens
     restate_points: bool = False  # each step's text ends with its target's listed point (examples.restate_target_points)
+    restate_occupants: bool = False  # ... and goes on with what is already in or on that target, with their points
 
     def __post_init__(self) -> None:
         if not 1 <= self.k <= 256:
             raise ValueError(f"k must be in [1, 256], got {self.k}")
         if self.expander == "llm" and self.llm is None:
             raise ValueError("the llm expander needs a base URL and a model")
+        if self.restate_occupants and not self.restate_points:
+            raise ValueError("--restate-occupants goes on from a restated point: pass --restate-points too")
 
 
 def pieces_of(demos: Iterable[DemonstrationRecord], n: int) -> list[ExampleSlice]:
@@ -230,11 +233,12 @@ def write_variant(src: Path, out: Path, config: VariantConfig, *, n: Optional[in
         [(p.id, parse_goal(p.demo.goal), step_views(p, vt), style) for p, vt in zip(pieces, labels)]
     )
     if config.restate_points:
-        texts = [restate_target_points(p, tx) for p, tx in zip(pieces, texts)]
+        texts = [restate_target_points(p, tx, occupants=config.restate_occupants) for p, tx in zip(pieces, texts)]
     examples = [build_example(p, vt, tx, style=style, k=config.k) for p, vt, tx in zip(pieces, labels, texts)]
     write_atomic(out / EXAMPLES, "".join(ex.model_dump_json() + "\n" for ex in examples))
 
-    modality: dict[str, Any] = {"strategy": policy.strategy, "restate_points": config.restate_points}
+    modality: dict[str, Any] = {"strategy": policy.strategy, "restate_points": config.restate_points,
+                                "restate_occupants": config.restate_occupants}
     if policy.strategy == "adaptive":
         modality.update(target_share=None if policy.threshold is not None else policy.share, threshold=threshold)
     if policy.strategy == "random":

@@ -8,7 +8,7 @@ from typing import Sequence
 
 from apivot_client.models import Action, InvalidAction
 from planner.grammar import PromptStyle, ReferenceStep, parse_action_line, parse_output, render_trace
-from planner.prompts import listed_points, restatement
+from planner.prompts import listed_points, occupants_of, restatement
 
 from .expand import StepView
 from .records import DemonstrationRecord, ExampleRecord, ExampleStep, StateRecord
@@ -133,18 +133,26 @@ def check_trace(
         raise TraceCheckError("the steps' visual thoughts do not parse back as written")
 
 
-def restate_target_points(piece: ExampleSlice, texts: Sequence[str]) -> list[str]:
+def restate_target_points(piece: ExampleSlice, texts: Sequence[str], *, occupants: bool = False) -> list[str]:
     """Each step's text with its target's listed point appended as the prompt's object list writes it
-    (``Target minifridge_1: [219, 540].``), where the step has a target in the start state's object list.
+    (``Target minifridge_1: [219, 540].``), where the step has a target in the start state's object list; with
+    ``occupants``, then what the start state's facts put in or on that target, with their listed points.
 
     Why: a place's point is the target's listed point or a spot near it, and the tiny planners do not learn to read
     it from the prompt (``training placing``); restated in the trace, the same name and bracket precede the digits
-    as in the object list, so writing them is a copy of the tokens that followed the last time."""
-    points = listed_points(piece.start.objects)  # the prompt's object list
+    as in the object list, so writing them is a copy of the tokens that followed the last time. The occupants are
+    the start state's for every step, as the runtime has only the request to write them from: the closed loop
+    re-plans after each action, so the first step's are the ones acted on."""
+    start = piece.start
+    points = listed_points(start.objects)  # the prompt's object list
     out = []
     for subgoal, text in zip(piece.subgoals, texts):
         point = points.get(subgoal.target) if subgoal.target else None
-        out.append(text if point is None else f"{text} {restatement(subgoal.target, point)}")
+        if point is None:
+            out.append(text)
+            continue
+        held = occupants_of(subgoal.target, start.objects, start.constraints) if occupants else None
+        out.append(f"{text} {restatement(subgoal.target, point, held)}")
     return out
 
 
