@@ -53,7 +53,7 @@ class Manifest(BaseModel):
     # Its traces restate each step's target's listed point (planner.prompts.restatement): the runtime writes the
     # digits from the request's object list once the model opens a restatement.
     restated_points: bool = False
-    # ... and goes on with the target's occupants, from the request's facts (planner.prompts.occupants_of).
+    # ... and goes on with the target's occupants, from the request's facts (planner.prompts.occupants_by_target).
     restated_occupants: bool = False
     # Future images are resized to this square before their encoding into Z_gt (training and the oracle mode).
     visual_target_size: Optional[int] = Field(None, ge=32, le=4096)

@@ -175,12 +175,22 @@ def restatement_completion(point: tuple[int, int], occupants: Optional[Occupants
     return f"{text}, holding {held or 'nothing'}"
 
 
-def occupants_of(target: str, objects: Sequence[SceneObject], constraints: Sequence[str]) -> list[tuple[str, tuple[int, int]]]:
-    """What the request's facts put directly inside or on ``target`` (``bowl_2 is inside minifridge_1``), with
-    their listed points, in the object list's order. Objects the list does not have are left out."""
-    facts = [parse_fact(line) for line in constraints]
-    inside = {f.subject for f in facts if f is not None and f.kind in ("inside", "on") and f.other == target}
-    return [(o.name, listed_point(o)) for o in objects if o.name in inside]
+def occupants_by_target(
+    objects: Sequence[SceneObject], constraints: Sequence[str]
+) -> dict[str, list[tuple[str, tuple[int, int]]]]:
+    """For each object the request's facts put something directly inside or on (``bowl_2 is inside minifridge_1``),
+    those things with their listed points, in the object list's order. Objects the list does not have are left
+    out; the facts are read once for every target."""
+    holders: dict[str, set[str]] = {}
+    for line in constraints:
+        fact = parse_fact(line)
+        if fact is not None and fact.kind in ("inside", "on") and fact.other is not None:
+            holders.setdefault(fact.subject, set()).add(fact.other)
+    out: dict[str, list[tuple[str, tuple[int, int]]]] = {}
+    for o in objects:
+        for holder in holders.get(o.name, ()):
+            out.setdefault(holder, []).append((o.name, listed_point(o)))
+    return out
 
 
 def format_objects(objects: Sequence[SceneObject]) -> str:

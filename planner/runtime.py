@@ -25,7 +25,7 @@ from .interface import Planner, PlanResult, check_deadline
 from .latent import encode_latent, encode_visual_targets
 from .manifest import Manifest, content_hash
 from .modeling import PlannerModel, SharedBases, load_planner_model
-from .prompts import build_prompt, listed_points, occupants_of, restatement_completion
+from .prompts import build_prompt, listed_points, occupants_by_target, restatement_completion
 
 
 class ModelPlanner(Planner):
@@ -138,11 +138,10 @@ class ModelPlanner(Planner):
         """The tokens that complete each object's restatement: ``u, v]``, its point as the prompt lists it, then
         for a checkpoint that restates occupants, what the request's facts put in or on it."""
         encode = self.bundle.tokenizer
-        occupants = self.manifest.restated_occupants
+        held = occupants_by_target(request.objects, request.constraints) if self.manifest.restated_occupants else None
         return {
-            name: tuple(encode(restatement_completion(
-                point, occupants_of(name, request.objects, request.constraints) if occupants else None,
-            ), add_special_tokens=False)["input_ids"])
+            name: tuple(encode(restatement_completion(point, None if held is None else held.get(name, [])),
+                               add_special_tokens=False)["input_ids"])
             for name, point in listed_points(request.objects).items()
         }
 

@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from apivot_client.models import SceneObject
-from planner.prompts import PromptParseError, build_prompt, occupants_of, parse_prompt, restatement, restatement_completion
+from planner.prompts import (PromptParseError, build_prompt, occupants_by_target, parse_prompt, restatement,
+                             restatement_completion)
 
 names = st.from_regex(r"[a-z]{2,9}_[0-9]{1,2}", fullmatch=True)
 points = st.tuples(st.integers(0, 1000), st.integers(0, 1000))
@@ -50,11 +51,12 @@ def test_a_targets_occupants_are_what_the_facts_put_in_or_on_it_in_the_lists_ord
              [("minifridge_1", (700.4, 300.6)), ("jar_1", (710, 320)), ("bowl_1", (120, 640)), ("box_1", (690.5, 280))]]
     facts = ["minifridge_1 door is open", "box_1 is inside minifridge_1", "bowl_1 is on counter_1",
              "jar_1 is on minifridge_1", "plate_9 is inside minifridge_1", "the fridge is cold", "bowl_1 is held"]
-    assert occupants_of("minifridge_1", scene, facts) == [("jar_1", (710, 320)), ("box_1", (690, 280))]
-    assert occupants_of("counter_1", scene, facts) == [("bowl_1", (120, 640))]
-    assert occupants_of("bowl_1", scene, facts) == []
+    by_target = occupants_by_target(scene, facts)
+    assert by_target["minifridge_1"] == [("jar_1", (710, 320)), ("box_1", (690, 280))]
+    assert by_target["counter_1"] == [("bowl_1", (120, 640))]
+    assert by_target.get("bowl_1", []) == []
     # The runtime writes what follows the bracket; the restatement is the object list's own format, then a full stop.
-    held = occupants_of("minifridge_1", scene, facts)
+    held = by_target["minifridge_1"]
     assert restatement_completion((700, 301), held) == "700, 301], holding jar_1: [710, 320], box_1: [690, 280]"
     assert restatement("minifridge_1", (700, 301), []) == "Target minifridge_1: [700, 301], holding nothing."
     assert restatement("minifridge_1", (700, 301)) == "Target minifridge_1: [700, 301]."

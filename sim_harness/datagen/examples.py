@@ -8,7 +8,7 @@ from typing import Sequence
 
 from apivot_client.models import Action, InvalidAction
 from planner.grammar import PromptStyle, ReferenceStep, parse_action_line, parse_output, render_trace
-from planner.prompts import listed_points, occupants_of, restatement
+from planner.prompts import listed_points, occupants_by_target, restatement
 
 from .expand import StepView
 from .records import DemonstrationRecord, ExampleRecord, ExampleStep, StateRecord
@@ -145,14 +145,15 @@ def restate_target_points(piece: ExampleSlice, texts: Sequence[str], *, occupant
     re-plans after each action, so the first step's are the ones acted on."""
     start = piece.start
     points = listed_points(start.objects)  # the prompt's object list
+    held = occupants_by_target(start.objects, start.constraints) if occupants else None
     out = []
     for subgoal, text in zip(piece.subgoals, texts):
         point = points.get(subgoal.target) if subgoal.target else None
         if point is None:
             out.append(text)
             continue
-        held = occupants_of(subgoal.target, start.objects, start.constraints) if occupants else None
-        out.append(f"{text} {restatement(subgoal.target, point, held)}")
+        target_holds = None if held is None else held.get(subgoal.target, [])
+        out.append(f"{text} {restatement(subgoal.target, point, target_holds)}")
     return out
 
 
