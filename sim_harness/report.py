@@ -4,7 +4,8 @@ and the seed's plots.
 Every figure is recomputed from each run's episodes.jsonl (and steps.jsonl for the trace analysis), never copied
 from a summary, so a report of a resumed or still-running run is exact for the episodes it holds. Runs are grouped
 by label (the manifest's, or `DIR=LABEL` on the command line): one table row per label, one column group per
-suite, like the seed's Tables 1 and 3. Plots (matplotlib, PNG):
+suite, like the seed's Tables 1 and 3; then, per run folder, where its episodes stop (success by the number of goal
+objects, and how often a place lands by how many had landed before it). Plots (matplotlib, PNG):
 - success_by_occupancy.png — success vs occupancy-ratio bins, one panel per task family, one line per label (seed Fig. 4);
 - success_vs_tokens.png — success vs mean completion tokens per planner call, one point per label (seed Fig. 6);
 - visual_thoughts_by_constraint.png — for each label whose planner writes reasoning steps, how often a step is
@@ -24,7 +25,8 @@ import numpy as np
 from sim_harness.evaluation.constraint_types import CONSTRAINT_TYPES, LABELS, UNCLASSIFIED, constraint_type
 from sim_harness.evaluation.records import EpisodeRecord, Manifest
 from sim_harness.evaluation.runlog import RunFolderError, read_episodes, read_manifest, read_steps
-from sim_harness.evaluation.stats import summarize, wilson_interval
+from sim_harness.evaluation.loop import place_outcomes
+from sim_harness.evaluation.stats import place_landing_by_order, success_by_goal_objects, summarize, wilson_interval
 
 FAMILY_ORDER = ("containment", "sorting", "storing_leftovers")
 SPLIT_ORDER = ("id", "long_horizon", "complex", "train")
@@ -68,6 +70,12 @@ def load_run(spec: str) -> Run:
         raise ReportError(str(exc)) from exc
     if not episodes:
         raise ReportError(f"{path} has no finished episodes yet")
+    if any(e.places is None for e in episodes):  # recorded before episodes kept their places: read them from the steps
+        steps = defaultdict(list)
+        for step in read_steps(path):
+            steps[step.episode].append(step)
+        episodes = [e if e.places is not None else e.model_copy(update={"places": place_outcomes(steps[e.index])})
+                    for e in episodes]
     return Run(path, label if sep else manifest.label, manifest.config["suite"], manifest, episodes)
 
 
@@ -153,6 +161,32 @@ def details_table(runs: Sequence[Run]) -> str:
             str(s["planner_calls"]), str(s["invalid_responses"]), str(s["server_errors"]),
             _fmt(s["mean_planner_ms_per_call"], ".0f"), failures,
         ]) + " |")
+    return "\n".join(lines)
+
+
+ORDER_COLUMNS = 4  # place-order columns: 1st, 2nd, 3rd, then every later one together
+
+
+def _ratio(landed: int, tried: int) -> str:
+    return f"{landed}/{tried} ({landed / tried:.2f})" if tried else "—"
+
+
+def progress_table(runs: Sequence[Run]) -> str:
+    """One row per run folder: success by the number of objects the goal moves, and how often a place lands by
+    how many of the episode's places had landed before it (where a multi-object episode stops)."""
+    sizes = sorted({n for run in runs for n in success_by_goal_objects(run.episodes)})
+    orders = ["1st", "2nd", "3rd", f"{ORDER_COLUMNS}th+"]
+    header = ["Run", "Planner", "Suite"] + [f"{n} object{'s' * (n > 1)}" for n in sizes] + [
+        f"{o} place lands" for o in orders]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for run in sorted(runs, key=lambda r: (_labels(runs).index(r.label), _suite_key(r.suite))):
+        by_size = success_by_goal_objects(run.episodes)
+        by_order = place_landing_by_order(run.episodes)
+        cells = [_ratio(*by_size[n]) if n in by_size else "—" for n in sizes]
+        for k in range(ORDER_COLUMNS):
+            group = by_order[k:k + 1] if k < ORDER_COLUMNS - 1 else by_order[k:]
+            cells.append(_ratio(sum(ok for ok, _ in group), sum(t for _, t in group)))
+        lines.append("| " + " | ".join([f"`{run.path.name}`", run.label, run.suite, *cells]) + " |")
     return "\n".join(lines)
 
 
@@ -348,6 +382,15 @@ def write_report(
         "## Runs",
         "",
         details_table(runs),
+        "",
+        "## Where episodes stop",
+        "",
+        "Success by the number of objects the goal moves (successes / episodes; — where a run did not record it), "
+        "and the share of places that land by how many of the episode's places had landed before: a planner that "
+        "places into an empty target but not beside what it already put there falls from the first column to the "
+        "second.",
+        "",
+        progress_table(runs),
         "",
         "## Plots",
         "",

@@ -75,6 +75,8 @@ def test_eval_against_the_real_server_writes_the_run_folder(random_run):
         assert e.max_steps == default_max_steps(len(instance.reference_plan))
         assert e.occupancy_ratio == pytest.approx(instance.occupancy_ratio)
         assert (e.family, e.split, e.n_prerequisites) == ("containment", "id", instance.n_prerequisites)
+        assert e.n_goal_objects == len(instance.goal.objects)
+        assert e.places == [s.result.ok for s in steps[e.index] if (s.executed_action or "").startswith("place(")]
         if not e.success:  # the random planner samples a fresh seed per call: it never ends as repeated_failure
             assert (e.failure_reason == "max_steps" and e.steps == e.max_steps) or e.failure_reason == "unsettled"
         assert e.success <= steps[e.index][-1].success_after
@@ -176,6 +178,7 @@ def test_an_interrupted_expert_run_resumes_without_duplicate_or_lost_episodes(tm
         plan = [str(a) for a in make_instance("containment/id", index, 0).reference_plan]
         assert [s.executed_action for s in steps[index]] == plan
         assert all(s.result.ok for s in steps[index])
+        assert records[index].places == [True] * sum(a.startswith("place(") for a in plan)
 
 
 def test_report_on_real_run_folders(random_run, tmp_path):

@@ -9,7 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from sim_harness.evaluation.records import EpisodeRecord
-from sim_harness.evaluation.stats import Z_95, summarize, wilson_interval
+from sim_harness.evaluation.stats import Z_95, place_landing_by_order, success_by_goal_objects, summarize, wilson_interval
 
 
 @pytest.mark.parametrize(
@@ -91,3 +91,22 @@ def test_unsettled_and_repeated_failures_are_counted_apart():
     s = summarize(episodes)
     assert (s["unsettled"], s["repeated_failures"]) == (1, 2)
     assert s["failure_reasons"] == {"max_steps": 1, "repeated_failure": 2, "unsettled": 1}
+
+
+def test_success_by_goal_objects_and_place_landing_by_order():
+    kw = dict(calls=4, completion=0, reasoning=0, trace_steps=0, with_vt=0)
+    episodes = [
+        _episode(0, True, **kw).model_copy(update={"n_goal_objects": 2, "places": [True, True]}),
+        # a failed place, then the same order again: both count at order 1 (one place had landed before)
+        _episode(1, False, **kw).model_copy(update={"n_goal_objects": 2, "places": [True, False, False]}),
+        _episode(2, False, **kw).model_copy(update={"n_goal_objects": 1, "places": [False]}),
+        _episode(3, True, **kw).model_copy(update={"n_goal_objects": 3, "places": [True, True, True]}),
+        _episode(4, True, **kw),  # recorded neither: counted in neither
+    ]
+    assert success_by_goal_objects(episodes) == {1: (0, 1), 2: (1, 2), 3: (1, 1)}
+    assert place_landing_by_order(episodes) == [(3, 4), (2, 4), (1, 1)]
+    s = summarize(episodes)
+    assert s["success_by_goal_objects"] == {"1": {"successes": 0, "episodes": 1}, "2": {"successes": 1, "episodes": 2},
+                                            "3": {"successes": 1, "episodes": 1}}
+    assert s["place_landing_by_order"][1] == {"landed_before": 1, "landed": 2, "tried": 4}
+    assert place_landing_by_order([_episode(0, False, **kw)]) == [] and success_by_goal_objects([]) == {}

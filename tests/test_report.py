@@ -6,10 +6,10 @@ import pytest
 from PIL import Image
 
 from apivot_client.models import TraceStep, Usage
-from sim_harness.evaluation.records import EpisodeRecord, Manifest, StepRecord
+from sim_harness.evaluation.records import EpisodeRecord, Manifest, StepRecord, StepResultRecord
 from sim_harness.evaluation.runlog import RunFolder
 from sim_harness.evaluation.stats import wilson_interval
-from sim_harness.report import ReportError, results_table, load_runs, write_report
+from sim_harness.report import ReportError, load_runs, progress_table, results_table, write_report
 
 OPEN_STEP = "I open minifridge_1. The key constraint is an ordering dependency: the door must be open first."
 TIGHT_STEP = "I place bowl_1 inside minifridge_1. The key constraint is spatial capacity: it needs half the free space."
@@ -115,3 +115,43 @@ def test_occupancy_is_binned_per_family(tmp_path):
     one = tmp_path / "one.png"
     assert plot_success_by_occupancy(runs[:1], one, n_bins=2)
     assert Image.open(tmp_path / "occ.png").size[0] > 1.8 * Image.open(one).size[0]  # a panel per family
+
+
+def _placing_run(path, episodes, *, record_places):
+    """episodes: (n_goal_objects, [place lands?]); with record_places False the run looks like one written before
+    episodes kept their places and their goal sizes (the report reads the places from its steps)."""
+    manifest = Manifest(kind="endpoint", label="p", config={"suite": "containment/id", "seed": 0,
+                                                            "episodes": len(episodes)}, created="t", updated="t")
+    with RunFolder(path) as run:
+        run.open(manifest, resume=False, result_keys=("suite",))
+        for i, (n_goal, places) in enumerate(episodes):
+            steps = [StepRecord(episode=i, episode_id=f"containment/id/{i}", step=0, response_id="r",
+                                executed_action="pick(bowl_1)", result=StepResultRecord(ok=True))]
+            steps += [StepRecord(episode=i, episode_id=f"containment/id/{i}", step=j + 1, response_id="r",
+                                 executed_action="place(bowl_1, minifridge_1, 500, 500)",
+                                 result=StepResultRecord(ok=ok)) for j, ok in enumerate(places)]
+            success = sum(places) == n_goal
+            run.append(EpisodeRecord(
+                index=i, episode_id=f"containment/id/{i}", suite="containment/id", family="containment", split="id",
+                seed=0, planner_seed=i, success=success, steps=len(steps), planner_calls=len(steps),
+                failed_steps=places.count(False), invalid_responses=0,
+                failure_reason=None if success else "repeated_failure", max_steps=12,
+                n_goal_objects=n_goal if record_places else None, places=places if record_places else None,
+            ), steps)
+    return path
+
+
+def test_where_episodes_stop_by_goal_size_and_place_order(tmp_path):
+    episodes = [(1, [True]), (2, [True, False]), (2, [True, True]), (3, [False]), (3, [True, True, True]),
+                (4, [True, True, True, True, True])]
+    new = _placing_run(tmp_path / "new", episodes, record_places=True)
+    old = _placing_run(tmp_path / "old", episodes, record_places=False)
+    rows = progress_table(load_runs([f"{new}=new", f"{old}=old"])).splitlines()
+    assert rows[0].split(" | ")[3:] == ["1 object", "2 objects", "3 objects", "4 objects", "1st place lands",
+                                        "2nd place lands", "3rd place lands", "4th+ place lands |"]
+    landing = ["5/6 (0.83)", "3/4 (0.75)", "2/2 (1.00)", "2/2 (1.00)"]  # the fourth column holds the 4th and 5th
+    assert rows[2].split(" | ")[3:] == ["1/1 (1.00)", "1/2 (0.50)", "1/2 (0.50)", "0/1 (0.00)", *landing[:-1],
+                                        landing[-1] + " |"]
+    # Read back from the steps of a run that did not record them: the same places, no goal sizes.
+    assert rows[3].split(" | ")[3:] == ["—"] * 4 + landing[:-1] + [landing[-1] + " |"]
+    assert "## Where episodes stop" in write_report([str(new)], tmp_path / "out").read_text()

@@ -128,8 +128,15 @@ def run_instance(planner: EpisodePlanner, instance, limits: EpisodeLimits) -> tu
         n_prerequisites=instance.n_prerequisites,
         sorting_regime=instance.sorting_regime,
         n_arms=instance.n_arms,
+        n_goal_objects=len(instance.goal.objects),
+        places=place_outcomes(steps),
     )
     return record, steps
+
+
+def place_outcomes(steps: list[StepRecord]) -> list[bool]:
+    """Whether each executed place action landed, in the order they ran."""
+    return [bool(s.result and s.result.ok) for s in steps if s.executed_action and s.executed_action.startswith("place(")]
 
 
 def _run_steps(

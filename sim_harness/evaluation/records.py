@@ -85,6 +85,9 @@ class EpisodeRecord(_Record):
     n_prerequisites: Optional[int] = None
     sorting_regime: Optional[str] = None
     n_arms: Optional[int] = None
+    n_goal_objects: Optional[int] = None  # the objects the goal moves (bowls to store, food to sort)
+    # Each executed place's outcome, in order (None: a run recorded before this field; the report reads its steps).
+    places: Optional[list[bool]] = None
 
 
 class Manifest(_Record):

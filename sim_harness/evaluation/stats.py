@@ -52,6 +52,35 @@ def visual_thought_rate(episodes: Sequence[EpisodeRecord]) -> Optional[float]:
     return sum(e.trace_steps_with_visual_thought for e in episodes) / steps if steps else None
 
 
+def success_by_goal_objects(episodes: Sequence[EpisodeRecord]) -> dict[int, tuple[int, int]]:
+    """{number of goal objects: (successes, episodes)} over the episodes that record it."""
+    out: dict[int, list[int]] = {}
+    for e in episodes:
+        if e.n_goal_objects is not None:
+            cell = out.setdefault(e.n_goal_objects, [0, 0])
+            cell[0] += e.success
+            cell[1] += 1
+    return {n: (s, t) for n, (s, t) in sorted(out.items())}
+
+
+def place_landing_by_order(episodes: Sequence[EpisodeRecord]) -> list[tuple[int, int]]:
+    """Entry k: (places that landed, places tried) among those an episode tried after k of its places had landed.
+
+    A multi-object task needs one landed place per object; where this falls from k = 0 to k = 1 the planner
+    places into an empty target but not beside what it already put there.
+    """
+    tally: list[list[int]] = []
+    for e in episodes:
+        landed = 0
+        for ok in e.places or ():
+            while len(tally) <= landed:
+                tally.append([0, 0])
+            tally[landed][0] += ok
+            tally[landed][1] += 1
+            landed += ok
+    return [(ok, tried) for ok, tried in tally]
+
+
 def summarize(episodes: Sequence[EpisodeRecord]) -> dict:
     """The summary.json figures of a set of finished episodes (any order; one suite or several)."""
     n = len(episodes)
@@ -81,4 +110,8 @@ def summarize(episodes: Sequence[EpisodeRecord]) -> dict:
         "repeated_failures": sum(e.failure_reason == "repeated_failure" for e in episodes),
         "mean_planner_ms_per_call": sum(e.planner_ms for e in episodes) / calls if calls else None,
         "mean_episode_wall_s": _mean(e.wall_s for e in episodes),
+        "success_by_goal_objects": {str(n): {"successes": s, "episodes": t}
+                                    for n, (s, t) in success_by_goal_objects(episodes).items()},
+        "place_landing_by_order": [{"landed_before": k, "landed": ok, "tried": tried}
+                                   for k, (ok, tried) in enumerate(place_landing_by_order(episodes))],
     }
