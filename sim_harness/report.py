@@ -25,8 +25,8 @@ import numpy as np
 from sim_harness.evaluation.constraint_types import CONSTRAINT_TYPES, LABELS, UNCLASSIFIED, constraint_type
 from sim_harness.evaluation.records import EpisodeRecord, Manifest
 from sim_harness.evaluation.runlog import RunFolderError, read_episodes, read_manifest, read_steps
-from sim_harness.evaluation.loop import place_outcomes
-from sim_harness.evaluation.stats import place_landing_by_order, success_by_goal_objects, summarize, wilson_interval
+from sim_harness.evaluation.stats import (place_landing_by_order, place_outcomes, success_by_goal_objects, summarize,
+                                         wilson_interval)
 
 FAMILY_ORDER = ("containment", "sorting", "storing_leftovers")
 SPLIT_ORDER = ("id", "long_horizon", "complex", "train")
@@ -175,7 +175,7 @@ def progress_table(runs: Sequence[Run]) -> str:
     """One row per run folder: success by the number of objects the goal moves, and how often a place lands by
     how many of the episode's places had landed before it (where a multi-object episode stops)."""
     sizes = sorted({n for run in runs for n in success_by_goal_objects(run.episodes)})
-    orders = ["1st", "2nd", "3rd", f"{ORDER_COLUMNS}th+"]
+    orders = ["1st", "2nd", "3rd"][: ORDER_COLUMNS - 1] + [f"{ORDER_COLUMNS}th+"]
     header = ["Run", "Planner", "Suite"] + [f"{n} object{'s' * (n > 1)}" for n in sizes] + [
         f"{o} place lands" for o in orders]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

@@ -19,6 +19,7 @@ from typing import Optional
 
 from .planners import Episode, EpisodePlanner, PlannerReply
 from .records import EpisodeRecord, StepRecord, StepResultRecord
+from .stats import place_outcomes
 
 
 @dataclass(frozen=True)
@@ -132,11 +133,6 @@ def run_instance(planner: EpisodePlanner, instance, limits: EpisodeLimits) -> tu
         places=place_outcomes(steps),
     )
     return record, steps
-
-
-def place_outcomes(steps: list[StepRecord]) -> list[bool]:
-    """Whether each executed place action landed, in the order they ran."""
-    return [bool(s.result and s.result.ok) for s in steps if s.executed_action and s.executed_action.startswith("place(")]
 
 
 def _run_steps(

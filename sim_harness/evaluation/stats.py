@@ -1,6 +1,6 @@
 """The numbers a run is judged by: success with a Wilson interval, token and visual-thought means.
 
-Everything here is a pure function of episode records, so the live summary, the final summary and the report all
+Everything here is a pure function of episode (or step) records, so the live summary, the final summary and the report all
 compute the same figures the same way.
 """
 
@@ -11,7 +11,7 @@ from collections import Counter
 from statistics import fmean
 from typing import Iterable, Optional, Sequence
 
-from .records import EpisodeRecord
+from .records import EpisodeRecord, StepRecord
 
 # Two-sided 95 %: the 0.975 quantile of the standard normal.
 Z_95 = 1.959963984540054
@@ -50,6 +50,11 @@ def visual_thought_rate(episodes: Sequence[EpisodeRecord]) -> Optional[float]:
     """Share of reasoning-trace steps (over all planner calls) that carry a visual thought; None without traces."""
     steps = sum(e.trace_steps for e in episodes)
     return sum(e.trace_steps_with_visual_thought for e in episodes) / steps if steps else None
+
+
+def place_outcomes(steps: Sequence[StepRecord]) -> list[bool]:
+    """Whether each executed place action landed, in the order they ran."""
+    return [bool(s.result and s.result.ok) for s in steps if s.executed_action and s.executed_action.startswith("place(")]
 
 
 def success_by_goal_objects(episodes: Sequence[EpisodeRecord]) -> dict[int, tuple[int, int]]:
