@@ -1,7 +1,7 @@
 """The numbers a run is judged by: success with a Wilson interval, token and visual-thought means.
 
-Everything here is a pure function of episode (or step) records, so the live summary, the final summary and the report all
-compute the same figures the same way.
+Everything here is a pure function of episode (or step) records, so the live summary, the final summary and the
+report all compute the same figures the same way.
 """
 
 from __future__ import annotations
