@@ -13,7 +13,8 @@ and any 5xx without the JSON error body. The server's resident memory is sampled
 Baseline in the same run: the p95 latency of the valid model request sent alone, before the load; the ratio is the
 p95 under load over it. Memory: ``rss_end_mb`` against ``rss_warm_mb`` (after the warm-up, the first 10 % of the run),
 target within 10 %; ``rss_late_peak_over_early_peak``, the highest sample of the warm run's second half over
-its first half's, reads a leak through the allocator's sawtooth. The figures are ONE JSON object on the last line.
+its first half's, reads a leak through a sawtooth (memory held until a full garbage collection). The figures are
+ONE JSON object on the last line.
 """
 
 from __future__ import annotations
@@ -213,8 +214,8 @@ def main() -> None:
         warm_until = 0.1 * args.minutes * 60
         warm = [mb for t, mb in soak.rss if t >= warm_until]
         rss_warm = warm[0] if warm else rss_start
-        # Resident memory under this load is a sawtooth (the allocator keeps and returns pages in waves), so one end
-        # sample depends on where the run stops on it; a leak also lifts the peaks of the run's later half.
+        # Memory held until a full garbage collection makes a sawtooth, on which one end sample says only where the
+        # run stopped; a leak also lifts the peaks of the run's later half.
         half = len(warm) // 2
         late_over_early = round(max(warm[half:]) / max(warm[:half]), 3) if half else None
         server.terminate()

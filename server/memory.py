@@ -5,7 +5,9 @@ freed (a decoded 4096x4096 image, a request body, a prefill's activations) insid
 image-decode pool, the planner threads and the event loop each have one. ``malloc_trim(0)`` returns those pages
 (every arena since glibc 2.8); elsewhere (musl, macOS) there is nothing to call and nothing happens. Measured with
 ``python bench/soak.py --minutes 4`` beside ``--heap-trim-s 0``, run side by side: resident memory at the end over its
-post-warm-up level 1.107 trimmed against 1.162 untrimmed. What still grows is not free heap.
+post-warm-up level 1.107 trimmed against 1.162 untrimmed. What still grew then was not free heap but memory
+in use: planner errors caught in a reference cycle (server.service's ``_until_given_up``), whose tracebacks held
+the planner's tensors until a full garbage collection; with the cycle broken the 10-minute soak stays flat.
 """
 
 from __future__ import annotations

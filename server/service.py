@@ -325,7 +325,13 @@ class PlannerService:
         timeout = call.deadline - time.monotonic()
         done, _ = await asyncio.wait([stage, *watchers], timeout=max(0.0, timeout), return_when=asyncio.FIRST_COMPLETED)
         if stage in done:
-            return stage.result()
+            try:
+                return stage.result()
+            finally:
+                # A failed stage's exception keeps this frame in its traceback; were the frame to keep the future,
+                # which keeps the exception, they would form a cycle, and the planner's tensors that the traceback's
+                # frames hold would wait for the next full garbage collection (minutes under load).
+                del stage, done
         call.cancelled.set()
         stage.cancel()
         if disconnect in done:

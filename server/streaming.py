@@ -75,12 +75,15 @@ async def open_plan_stream(service: PlannerService, request: PlanRequest, plan_i
                 next_event.cancel()
                 while not events.empty():  # the planner's last events were queued before its result
                     yield events.get_nowait()
-                try:
+                # Read, not re-raised: raised here, the error's traceback would take in this frame, which keeps the
+                # task that keeps the error, and the cycle would hold the planner's frames until a full collection.
+                error = call.exception()
+                if error is None:
                     yield "plan", call.result()
-                except ApiError as error:
+                elif isinstance(error, ApiError):
                     yield "error", _error(error.status_code, error.code, error.message, error.field)
-                except Exception:  # what would be a 500 without streaming
-                    log.exception("streamed plan call %s failed", plan_id)
+                else:  # what would be a 500 without streaming
+                    log.error("streamed plan call %s failed", plan_id, exc_info=error)
                     yield "error", _error(500, "internal_error", "the planner failed; the server log has the details")
                 return
         finally:

@@ -1,8 +1,10 @@
 """Shared pieces of the server and client tests: a real server on a free loopback port, a sample observation."""
 
 import base64
+import gc
 import io
 import time
+import types
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -45,6 +47,27 @@ def wait_ready(url: str, timeout_s: float = 60.0, headers=None) -> None:
         assert time.monotonic() < deadline, "server not ready in time"
         time.sleep(0.02)
 
+
+@contextmanager
+def frames_left_in_cycles() -> Iterator[set[str]]:
+    """The frames of server/ and planner/ code that the block's requests left in reference cycles. Such a frame (in a
+    caught error's traceback, say) keeps its locals, a planner's tensors among them, until the next full garbage
+    collection: minutes under load. The set is filled when the block ends."""
+    ours = (str(ROOT / "server"), str(ROOT / "planner"))
+    found: set[str] = set()
+    gc.collect()
+    gc.disable()
+    try:
+        yield found
+        time.sleep(0.5)  # the server's thread leaves its handler after the answer is on the wire
+        gc.set_debug(gc.DEBUG_SAVEALL)
+        gc.collect()
+        found.update(f"{o.f_code.co_filename}:{o.f_code.co_name}" for o in gc.garbage
+                     if isinstance(o, types.FrameType) and o.f_code.co_filename.startswith(ours))
+    finally:
+        gc.set_debug(0)
+        gc.garbage.clear()
+        gc.enable()
 
 @contextmanager
 def serve(*checkpoints: str | Path, ready: bool = True, **settings) -> Iterator[BackgroundServer]:

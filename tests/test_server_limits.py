@@ -17,7 +17,7 @@ from apivot_client import PlannerClient, ServiceUnavailableError
 from apivot_client.models import ErrorBody, PlanResponse
 from planner.tiny import TinySpec, build_tiny_checkpoint
 
-from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, plan_body, png_b64, png_bytes, serve
+from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, frames_left_in_cycles, plan_body, png_b64, png_bytes, serve
 
 SHORT = {"max_new_tokens": 16}
 LONG = {"max_new_tokens": 8192, "mode": "never"}  # greedy, no visual thoughts: far longer than any test waits
@@ -108,6 +108,15 @@ def test_a_prompt_longer_than_the_context_is_refused_before_the_prefill(server):
     assert seconds < 3.0  # tokenizing only: a 36k-token prefill alone takes several seconds on 2 cores
     assert in_flight(server.url, server.planner) == 0
 
+
+
+def test_a_refused_call_is_freed_when_answered_not_at_a_later_garbage_collection(server):
+    """A planner's error re-raised through the service (here the prompt-token limit) must not sit in a reference
+    cycle: under load one kept the planner's tensors for minutes (bench/soak.py: resident memory +25 % in a sawtooth)."""
+    with frames_left_in_cycles() as cyclic:
+        response = httpx.post(server.url + "/plan", json=plan_body(constraints=long_constraints(72), **SHORT), timeout=60)
+        assert response.status_code == 422 and code_of(response) == "prompt_too_long"
+    assert cyclic == set()
 
 def test_the_generation_budget_counts_against_the_context(server):
     body = plan_body(constraints=long_constraints(52), max_new_tokens=8192)  # ~27k prompt tokens + 8192 > 32768

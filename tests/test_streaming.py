@@ -23,7 +23,7 @@ from apivot_client import (
 from apivot_client.models import ErrorBody
 from planner.prompts import build_prompt
 
-from test_server_common import RANDOM_CHECKPOINT, plan_body, serve
+from test_server_common import RANDOM_CHECKPOINT, frames_left_in_cycles, plan_body, serve
 from test_server_limits import LONG, wait_for_in_flight
 from test_training_common import ROOT
 
@@ -105,14 +105,31 @@ def test_a_planner_that_plans_in_one_piece_streams_only_its_plan(server):
 
 def test_a_deadline_after_the_stream_began_is_an_error_event(tiny_checkpoint):
     with serve(tiny_checkpoint, request_timeout_s=1.0, torch_threads=1) as server:
-        with PlannerClient(server.url, max_retries=0) as client:
+        with PlannerClient(server.url, max_retries=0) as client, frames_left_in_cycles() as cyclic:
             events = []
             with pytest.raises(GatewayTimeoutError) as raised:
                 for event in client.send_stream(PlanRequest.model_validate(plan_body(**LONG))):
                     events.append(event)
     assert raised.value.code == "deadline_exceeded" and raised.value.status == 504
     assert events and all(isinstance(e, TraceDelta) for e in events)  # it had been decoding
+    assert cyclic == set()  # the planner's error is freed with its answer (test_server_limits says why)
 
+
+def test_an_unexpected_planner_failure_after_the_stream_began_is_an_internal_error_event(server, monkeypatch, caplog):
+    """Fault injection: the Random planner raising what no input should make it raise."""
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(server.app.state.service.worker("floor").planner, "plan", fail)
+    body = {**SAMPLE, "planner": "floor", "stream": True}
+    with httpx.stream("POST", server.url + "/plan", json=body, timeout=60) as response:
+        assert response.status_code == 200  # admitted and decoded: the stream had begun
+        lines = list(response.iter_lines())
+    assert lines[0] == "event: error"
+    assert json.loads(lines[1].removeprefix("data: "))["error"] == {
+        "code": "internal_error", "message": "the planner failed; the server log has the details", "field": None}
+    assert "streamed plan call" in caplog.text and "RuntimeError: boom" in caplog.text
 
 def test_a_reader_that_stops_reading_ends_the_call(tiny_checkpoint):
     with serve(tiny_checkpoint, torch_threads=1) as server:
