@@ -83,6 +83,8 @@ def test_the_app_answers_every_failure_in_the_contracts_shape(url, caplog):
     conflict = httpx.get(url + "/test/http-409")
     assert conflict.status_code == 409 and conflict.json()["error"] == {
         "code": "invalid_request", "message": "conflict here", "field": None}
+    invalid = httpx.post(url + "/plan", json={"goal": "x"})  # a body the schema refuses: our handler, not FastAPI's
+    assert invalid.status_code == 422 and invalid.json()["error"]["code"] == "missing_field"
     responses = httpx.get(url + "/openapi.json").json()["paths"]["/plan"]["post"]["responses"]
     assert responses["422"]["description"] == "error codes: " + ", ".join(ERROR_CODES[422])
     assert responses["500"]["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorBody"}
