@@ -132,7 +132,8 @@ def test_rendered_traces_parse_back_to_their_steps_and_plan(steps, plan, style, 
 def test_apivot_output_without_answer_is_one_invalid_entry():
     out = parse_output("<think>Step 1: I open the fridge.", OBJECTS, style="apivot")
     assert out.actions == [] and len(out.invalid_actions) == 1
-    assert "<answer>" in out.invalid_actions[0].reason
+    assert out.invalid_actions[0].line == ""  # no line of the output is the culprit
+    assert out.invalid_actions[0].reason == "no <answer> section in the output"
     assert [s.text for s in out.steps] == ["I open the fridge."]
 
 
