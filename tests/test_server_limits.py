@@ -269,7 +269,11 @@ def test_shutdown_drains_what_fits_in_the_grace_period_and_answers_the_rest_503(
         calls = [threading.Thread(target=post, args=("short", plan_body(max_new_tokens=64, mode="never")))]
         calls += [threading.Thread(target=post, args=(f"long{i}", plan_body(**LONG))) for i in range(3)]
         calls[0].start()
-        wait_for_in_flight(server.url, planner, 1)
+        deadline = time.monotonic() + 30
+        # On a loaded machine this thread may not poll again before the short call has finished: then it was admitted.
+        while in_flight(server.url, planner) != 1 and "short" not in results:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
         for call in calls[1:]:
             call.start()
         deadline = time.monotonic() + 30
