@@ -69,6 +69,7 @@ def frames_left_in_cycles() -> Iterator[set[str]]:
         gc.garbage.clear()
         gc.enable()
 
+
 @contextmanager
 def serve(*checkpoints: str | Path, ready: bool = True, **settings) -> Iterator[BackgroundServer]:
     """A real server in a thread hosting the given checkpoints (DIR or NAME=DIR), stopped on exit."""

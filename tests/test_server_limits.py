@@ -9,6 +9,7 @@ import socket
 import threading
 import time
 from pathlib import Path
+from typing import Callable
 
 import httpx
 import pytest
@@ -17,7 +18,8 @@ from apivot_client import PlannerClient, ServiceUnavailableError
 from apivot_client.models import ErrorBody, PlanResponse
 from planner.tiny import TinySpec, build_tiny_checkpoint
 
-from test_server_common import GOAL, OBJECTS, RANDOM_CHECKPOINT, frames_left_in_cycles, plan_body, png_b64, png_bytes, serve
+from test_server_common import (GOAL, OBJECTS, RANDOM_CHECKPOINT, frames_left_in_cycles, plan_body, png_b64, png_bytes,
+                                serve)
 
 SHORT = {"max_new_tokens": 16}
 LONG = {"max_new_tokens": 8192, "mode": "never"}  # greedy, no visual thoughts: far longer than any test waits
@@ -35,13 +37,18 @@ def in_flight(url: str, planner: str) -> float:
     return 0.0
 
 
-def wait_for_in_flight(url: str, planner: str, count: int, timeout_s: float = 30.0) -> float:
-    """Seconds until the planner has exactly ``count`` calls admitted."""
+def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = 30.0) -> float:
+    """Seconds until ``condition()`` holds."""
     started = time.monotonic()
-    while in_flight(url, planner) != count:
-        assert time.monotonic() - started < timeout_s, f"in_flight never reached {count}"
+    while not condition():
+        assert time.monotonic() - started < timeout_s, f"never {what}"
         time.sleep(0.01)
     return time.monotonic() - started
+
+
+def wait_for_in_flight(url: str, planner: str, count: int, timeout_s: float = 30.0) -> float:
+    """Seconds until the planner has exactly ``count`` calls admitted."""
+    return wait_until(lambda: in_flight(url, planner) == count, f"{count} calls in flight", timeout_s)
 
 
 def code_of(response: httpx.Response) -> str:
@@ -109,14 +116,15 @@ def test_a_prompt_longer_than_the_context_is_refused_before_the_prefill(server):
     assert in_flight(server.url, server.planner) == 0
 
 
-
 def test_a_refused_call_is_freed_when_answered_not_at_a_later_garbage_collection(server):
     """A planner's error re-raised through the service (here the prompt-token limit) must not sit in a reference
-    cycle: under load one kept the planner's tensors for minutes (bench/soak.py: resident memory +25 % in a sawtooth)."""
+    cycle: under load one kept the planner's tensors for minutes (bench/soak.py: resident memory +25 %, a sawtooth)."""
+    body = plan_body(constraints=long_constraints(72), **SHORT)
     with frames_left_in_cycles() as cyclic:
-        response = httpx.post(server.url + "/plan", json=plan_body(constraints=long_constraints(72), **SHORT), timeout=60)
+        response = httpx.post(server.url + "/plan", json=body, timeout=60)
         assert response.status_code == 422 and code_of(response) == "prompt_too_long"
     assert cyclic == set()
+
 
 def test_the_generation_budget_counts_against_the_context(server):
     body = plan_body(constraints=long_constraints(52), max_new_tokens=8192)  # ~27k prompt tokens + 8192 > 32768
@@ -269,17 +277,11 @@ def test_shutdown_drains_what_fits_in_the_grace_period_and_answers_the_rest_503(
         calls = [threading.Thread(target=post, args=("short", plan_body(max_new_tokens=64, mode="never")))]
         calls += [threading.Thread(target=post, args=(f"long{i}", plan_body(**LONG))) for i in range(3)]
         calls[0].start()
-        deadline = time.monotonic() + 30
         # On a loaded machine this thread may not poll again before the short call has finished: then it was admitted.
-        while in_flight(server.url, planner) != 1 and "short" not in results:
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
+        wait_until(lambda: in_flight(server.url, planner) == 1 or "short" in results, "the short call admitted")
         for call in calls[1:]:
             call.start()
-        deadline = time.monotonic() + 30
-        while in_flight(server.url, planner) != 4 - ("short" in results):  # the three long ones are admitted
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
+        wait_until(lambda: in_flight(server.url, planner) == 4 - ("short" in results), "the three long calls admitted")
         started = time.monotonic()
         server.stop()  # what SIGTERM does
         stopped_s = time.monotonic() - started

@@ -131,6 +131,7 @@ def test_an_unexpected_planner_failure_after_the_stream_began_is_an_internal_err
         "code": "internal_error", "message": "the planner failed; the server log has the details", "field": None}
     assert "streamed plan call" in caplog.text and "RuntimeError: boom" in caplog.text
 
+
 def test_a_reader_that_stops_reading_ends_the_call(tiny_checkpoint):
     with serve(tiny_checkpoint, torch_threads=1) as server:
         planner = httpx.get(server.url + "/planners").json()["default"]
