@@ -4,7 +4,7 @@
 
 Data flows one way, each step through the project's own CLI or API:
   1. the reference-trace datasets the config lists (python -m sim_harness datagen; the shipped recipe's are
-     containment/train and sorting/train), with their `always`, `text` and `perception` variants
+     containment/train and sorting/train), with the variants it lists (VARIANT_OPTIONS)
   2. a tokenizer trained on every prompt (both templates) and trace of them, and a random tiny Qwen3-VL base
   3. the base's pretraining on perception answers: where objects are, what holds what, where things fit
   4. apivot-tiny (the three-stage curriculum) and text-tiny (text-only SFT), both from that base, side by side
@@ -146,6 +146,21 @@ def package(runs: dict[str, Path], dest: Path) -> None:
     package_adapter(runs["text"], "text-tiny", dest)
 
 
+# Each variant a pipeline dataset may list: the datagen subcommand and options that write it from its source.
+VARIANT_OPTIONS = {
+    "always": ("variant", "--modality", "always"),
+    "text": ("variant", "--modality", "text"),
+    "perception": ("perception",),
+    # The source's adaptive labels (and the text variant's traces), each step's text ending with its target's
+    # listed point as the object list writes it; the shipped runs train on these, and the runtime writes the digits.
+    "restate": ("variant", "--modality", "adaptive", "--restate-points"),
+    "text-restate": ("variant", "--modality", "text", "--restate-points"),
+}
+# Not in the tokenizer's corpus: a restatement repeats the object list's `name: [u, v]`, which the prompts already
+# carry, and the shipped checkpoints' tokenizer was learned without them (adding them would move its merges).
+RESTATED = {"restate", "text-restate"}
+
+
 def variant_folder(data: Path, name: str, variant: str) -> Path:
     """Where a dataset's variant is written (its source is data / name)."""
     return data / f"{name}-{variant}"
@@ -175,11 +190,14 @@ def _datasets(cfg: dict, data: Path, timings: Timings) -> list[Path]:
         folders.append(src)
         for variant in ds.get("variants", []):
             out = variant_folder(data, ds["name"], variant)
-            args = (["perception", "--src", str(src), "--out", str(out)] if variant == "perception" else
-                    ["variant", "--src", str(src), "--modality", variant, "--out", str(out)])
+            if variant not in VARIANT_OPTIONS:
+                raise SystemExit(f"{ds['name']}: unknown variant {variant!r}; known: {', '.join(VARIANT_OPTIONS)}")
+            command, *options = VARIANT_OPTIONS[variant]
+            args = [command, "--src", str(src), *options, "--out", str(out)]
             timings.step(f"variant {out.name}", _complete_dataset(out), lambda args=args: _run(
                 "-m", "sim_harness", "datagen", *args))
-            folders.append(out)
+            if variant not in RESTATED:
+                folders.append(out)
     return folders
 
 

@@ -16,7 +16,6 @@ from training.config import TrainConfig
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "make_tiny_checkpoints.py"
 PIPELINE = ROOT / "configs" / "tiny" / "pipeline.toml"
-VARIANTS = {"always", "text", "perception", "adaptive"}  # datagen's modalities, and its perception subcommand
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +41,7 @@ def test_every_stage_reads_folders_the_pipeline_writes(script, pipeline, configs
     data = ROOT / pipeline["data"]
     made = set()
     for ds in pipeline["datasets"]:
-        assert set(ds.get("variants", [])) <= VARIANTS, ds
+        assert set(ds.get("variants", [])) <= set(script.VARIANT_OPTIONS), ds
         made.add(data / ds["name"])
         made |= {script.variant_folder(data, ds["name"], v) for v in ds.get("variants", [])}
     for key, config in configs.items():
