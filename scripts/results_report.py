@@ -9,7 +9,9 @@ One pool of run folders under --runs feeds both reports:
   text-tiny (the text-finetuning baseline), the expert, and with --with-base the tiny base with no adapter (the
   seed's base-VLM row);
 - baselines (containment/id, sorting/id): the expert, Random, Fast Downward, the text-prompt tiny (text-tiny) and
-  VLM-TAMP-style with text-tiny as its VLM (--baseline-episodes each; the expert and text-tiny runs are shared).
+  VLM-TAMP-style with text-tiny as its VLM (--baseline-episodes each; the expert and text-tiny runs are shared);
+- fit (containment/train, --episodes): apivot-tiny (adaptive) and text-tiny on scenes they were trained on, whose
+  table goes into docs/results-notes.md between its markers (so into docs/results.md after the main table).
 
 Every run folder is resumed when it exists, so rerunning continues, and more episodes extend a run. Model runs are
 spread over --servers server processes (each hosts the planners the selected runs call, on one torch thread with the
@@ -42,7 +44,9 @@ PLANNERS = {  # hosted by every server started here
 }
 RESULT_SUITES = ("containment/id", "sorting/id", "storing_leftovers/id")
 BASELINE_SUITES = ("containment/id", "sorting/id")
-MARKS = ("<!-- baselines-report:start -->", "<!-- baselines-report:end -->")
+FIT_SUITE = "containment/train"  # the instances the shipped datasets were generated from
+BASELINE_MARKS = ("<!-- baselines-report:start -->", "<!-- baselines-report:end -->")
+FIT_MARKS = ("<!-- fit-report:start -->", "<!-- fit-report:end -->")
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,12 @@ def plan_runs(episodes: int, baseline_episodes: int, with_base: bool) -> list[Ru
         if with_base:
             runs.append(RunSpec(f"base-{tag}", episodes, ("eval", "--suite", suite, "--label", "tiny base (no SFT)"),
                                 "tiny-base", ("results",)))
+    tag = FIT_SUITE.replace("/", "-")
+    runs.append(RunSpec(f"apivot-adaptive-{tag}", episodes, (
+        "eval", "--suite", FIT_SUITE, "--mode", "adaptive", "--label", "apivot-tiny (adaptive)"), "apivot-tiny",
+        ("fit",)))
+    runs.append(RunSpec(f"text-{tag}", episodes, ("eval", "--suite", FIT_SUITE, "--label", "text-tiny (text SFT)"),
+                        "text-tiny", ("fit",)))
     for suite in BASELINE_SUITES:
         tag = suite.replace("/", "-")
         runs.append(RunSpec(f"random-{tag}", baseline_episodes, ("eval", "--suite", suite, "--label", "random"),
@@ -116,17 +126,19 @@ def report(runs: Path, specs: list[RunSpec], which: str, out: Path, markdown: st
     return out / markdown
 
 
-def copy_table_into(report_md: Path, doc: Path) -> None:
-    """The report's first table (with the sentence that explains it) replaces what docs/baselines.md holds between
-    its markers."""
+def copy_table_into(report_md: Path, doc: Path, marks: tuple[str, str]) -> None:
+    """The report's first table (with the sentence that explains it) replaces what `doc` holds between the
+    markers."""
     lines = report_md.read_text().splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("Success is the share"))
     end = next(i for i in range(start + 2, len(lines)) if lines[i].startswith("|") and not lines[i + 1].startswith("|"))
-    head, _, rest = doc.read_text().partition(MARKS[0])
-    _, _, tail = rest.partition(MARKS[1])
+    head, found, rest = doc.read_text().partition(marks[0])
+    if not found:
+        raise SystemExit(f"{doc} has no {marks[0]} ... {marks[1]} block for the table")
+    _, _, tail = rest.partition(marks[1])
     link = os.path.relpath(report_md, doc.parent)
-    body = "\n".join([MARKS[0], f"By `scripts/results_report.py`; runs and plots: [{link}]({link}).", "",
-                      *lines[start : end + 1], MARKS[1]])
+    body = "\n".join([marks[0], f"By `scripts/results_report.py`; runs and plots: [{link}]({link}).", "",
+                      *lines[start : end + 1], marks[1]])
     tmp = doc.with_name(doc.name + ".tmp")
     tmp.write_text(head + body + tail)
     os.replace(tmp, doc)
@@ -172,11 +184,16 @@ def main() -> None:
                     process.kill()
                     process.wait()
 
+    notes = ROOT / "docs" / "results-notes.md"
+    if any((args.runs / s.name / "manifest.json").is_file() for s in specs if "fit" in s.reports):
+        fit = report(args.runs, specs, "fit", ROOT / "docs" / "fit", "report.md",
+                     "Fit: the tiny planners on scenes they were trained on", None)
+        copy_table_into(fit, notes, FIT_MARKS)
     report(args.runs, specs, "results", ROOT / "docs", "results.md", "Results: the tiny planners in the closed loop",
-           ROOT / "docs" / "results-notes.md")
+           notes)
     baselines = report(args.runs, specs, "baselines", ROOT / "docs" / "baselines", "report.md",
                        "Baselines behind the /plan contract", None)
-    copy_table_into(baselines, ROOT / "docs" / "baselines.md")
+    copy_table_into(baselines, ROOT / "docs" / "baselines.md", BASELINE_MARKS)
 
 
 if __name__ == "__main__":
