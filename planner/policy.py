@@ -115,7 +115,8 @@ class DecodeRun:
                  on_event: Optional[Callable[[str, dict], None]] = None):
         self.d = decoder
         self.on_event = on_event
-        self.emitted = 0  # chars of the trace the listener has been given
+        self.emitted = 0  # chars of the trace the listener holds
+        self.agreed = 0  # how many of them still read as this trace does (a truncation lowers it)
         self.settings = settings
         self.check = check  # raises once the request's deadline passed or it was cancelled
         self.mode = settings.mode if decoder.style == "apivot" else "never"
@@ -204,10 +205,12 @@ class DecodeRun:
         ``always`` rewinding over a step marker to insert the step's visual thought). Called once a token has been
         handled (never between a marker's last token and its rewind), so what is taken back is only ever a step
         marker still being written: the text before ``settled`` is final."""
-        if self.on_event is not None and len(self.text) > self.emitted:
-            self.on_event("trace", {"offset": self.emitted, "text": self.text[self.emitted :],
+        if self.on_event is not None and (self.agreed < len(self.text) or self.emitted != len(self.text)):
+            # A truncation that nothing follows (a step marker taken back as the budget runs out) is sent too, as
+            # empty text at the cut, or the listener's trace would keep the marker the plan does not have.
+            self.on_event("trace", {"offset": self.agreed, "text": self.text[self.agreed :],
                                     "settled": self._settled()})
-            self.emitted = len(self.text)
+            self.emitted = self.agreed = len(self.text)
 
     def _settled(self) -> int:
         """Chars of the trace no rewind can reach: a rewind drops whole tokens from the one holding a step
@@ -221,7 +224,7 @@ class DecodeRun:
         del self.tokens[n_tokens:], self.pieces[n_tokens:], self.ends[n_tokens:]
         self.text = self.text[: self.ends[-1] if self.ends else 0]
         self.stream = DecodeStream(skip_special_tokens=False)
-        self.emitted = min(self.emitted, len(self.text))  # the next text given starts where the trace now ends
+        self.agreed = min(self.agreed, len(self.text))  # the next text given starts where the trace now ends
 
     def _visual_thought(self, *, forced: bool, prefix: Sequence[int] = ()) -> None:
         prefix = list(prefix)

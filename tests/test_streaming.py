@@ -29,9 +29,11 @@ from test_training_common import ROOT
 
 SHIPPED = ROOT / "checkpoints" / "apivot-tiny"
 SAMPLE = json.loads((ROOT / "docs" / "sample_request.json").read_text())
-# The shipped planner in mode always under this reasoning budget writes a step marker it then takes back (no budget
-# left for that step's visual thought), so the stream carries a rewind.
+# Mode always under this reasoning budget takes text back: a step marker written before its step's visual thought
+# (rewound to insert the thought), and one the budget leaves no thought for (rewound and closed, which nothing
+# follows: the stream must still say so). Adaptive mode never takes text back.
 REWINDS = {"mode": "always", "max_new_tokens": 300, "max_reasoning_tokens": 100}
+APPENDS_ONLY = {"mode": "adaptive", "max_new_tokens": 300}
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +61,7 @@ def _replay(events) -> tuple[str, list[VisualThoughtEvent], PlanResponse, int]:
     return trace, thoughts, final, rewinds
 
 
-@pytest.mark.parametrize("fields", [{"mode": "always", "max_new_tokens": 300}, REWINDS])
+@pytest.mark.parametrize("fields", [APPENDS_ONLY, {"mode": "always", "max_new_tokens": 300}, REWINDS])
 def test_the_events_rebuild_the_trace_of_the_plan_they_end_with(server, fields):
     request = PlanRequest.model_validate({**SAMPLE, **fields})
     with PlannerClient(server.url) as client:
@@ -67,7 +69,10 @@ def test_the_events_rebuild_the_trace_of_the_plan_they_end_with(server, fields):
         plain = client.send(request)
     assert trace == final.trace == plain.trace and len(trace) > 200
     assert final.usage == plain.usage and final.actions == plain.actions
-    assert rewinds == (1 if fields is REWINDS else 0)
+    if fields is APPENDS_ONLY:
+        assert rewinds == 0
+    if fields is REWINDS:
+        assert rewinds >= 1
     assert [t.index for t in thoughts] == list(range(final.usage.visual_thoughts)) and thoughts
     for thought in thoughts:
         assert trace[thought.offset :].startswith("<|vt_start|>")
