@@ -8,10 +8,17 @@ One pool of run folders under --runs feeds both reports:
   (adaptive, always, never, and oracle: the visual thoughts replaced by the encoded ground-truth future images),
   text-tiny (the text-finetuning baseline), the expert, and with --with-base the tiny base with no adapter (the
   seed's base-VLM row);
-- baselines (containment/id, sorting/id): the expert, Random, Fast Downward, the text-prompt tiny (text-tiny) and
-  VLM-TAMP-style with text-tiny as its VLM (--baseline-episodes each; the expert and text-tiny runs are shared);
+- baselines (containment/id, sorting/id): the expert, Random, Fast Downward, the text-prompt tiny (text-tiny), and
+  VLM-TAMP-style and Reflect-VLM-style (five actions imagined in the simulator, one reflection) with text-tiny as
+  their VLM (--baseline-episodes each; the expert and text-tiny runs are shared);
 - fit (containment/train, --episodes): apivot-tiny (adaptive) and text-tiny on scenes they were trained on, whose
-  table goes into docs/results-notes.md between its markers (so into docs/results.md after the main table).
+  table goes into docs/results-notes.md between its markers (so into docs/results.md after the main table);
+- ood (long_horizon and complex of both training families, --episodes): apivot-tiny (adaptive), text-tiny, Fast
+  Downward and the expert, the seed's within-family OOD table; into docs/results-notes.md between its markers too.
+
+A report is written only when every run it covers has a run folder (any number of episodes: the table shows n);
+otherwise it is skipped with the names of the missing runs, so a partial `--only` never replaces a document's rows
+with fewer.
 
 Every run folder is resumed when it exists, so rerunning continues, and more episodes extend a run. Model runs are
 spread over --servers server processes (each hosts the planners the selected runs call, on one torch thread with the
@@ -45,8 +52,10 @@ PLANNERS = {  # hosted by every server started here
 RESULT_SUITES = ("containment/id", "sorting/id", "storing_leftovers/id")
 BASELINE_SUITES = ("containment/id", "sorting/id")
 FIT_SUITE = "containment/train"  # the instances the shipped datasets were generated from
+OOD_SUITES = ("containment/long_horizon", "containment/complex", "sorting/long_horizon", "sorting/complex")
 BASELINE_MARKS = ("<!-- baselines-report:start -->", "<!-- baselines-report:end -->")
 FIT_MARKS = ("<!-- fit-report:start -->", "<!-- fit-report:end -->")
+OOD_MARKS = ("<!-- ood-report:start -->", "<!-- ood-report:end -->")
 
 
 @dataclass(frozen=True)
@@ -80,6 +89,17 @@ def plan_runs(episodes: int, baseline_episodes: int, with_base: bool) -> list[Ru
         ("fit",)))
     runs.append(RunSpec(f"text-{tag}", episodes, ("eval", "--suite", FIT_SUITE, "--label", "text-tiny (text SFT)"),
                         "text-tiny", ("fit",)))
+    for suite in OOD_SUITES:
+        tag = suite.replace("/", "-")
+        runs.append(RunSpec(f"expert-{tag}", episodes, ("expert", "--suite", suite, "--label", "expert"), None,
+                            ("ood",)))
+        runs.append(RunSpec(f"apivot-adaptive-{tag}", episodes, (
+            "eval", "--suite", suite, "--mode", "adaptive", "--label", "apivot-tiny (adaptive)"), "apivot-tiny",
+            ("ood",)))
+        runs.append(RunSpec(f"text-{tag}", episodes, ("eval", "--suite", suite, "--label", "text-tiny (text SFT)"),
+                            "text-tiny", ("ood",)))
+        runs.append(RunSpec(f"fast-downward-{tag}", episodes, (
+            "eval", "--suite", suite, "--label", "Fast Downward"), "fast-downward", ("ood",)))
     for suite in BASELINE_SUITES:
         tag = suite.replace("/", "-")
         runs.append(RunSpec(f"random-{tag}", baseline_episodes, ("eval", "--suite", suite, "--label", "random"),
@@ -88,6 +108,9 @@ def plan_runs(episodes: int, baseline_episodes: int, with_base: bool) -> list[Ru
             "eval", "--suite", suite, "--label", "Fast Downward"), "fast-downward", ("baselines",)))
         runs.append(RunSpec(f"vlm-tamp-{tag}", baseline_episodes, (
             "eval", "--suite", suite, "--harness-planner", "vlm_tamp", "--label", "VLM-TAMP-style (text-tiny)"),
+            "text-tiny", ("baselines",)))
+        runs.append(RunSpec(f"reflect-vlm-{tag}", baseline_episodes, (
+            "eval", "--suite", suite, "--harness-planner", "reflect_vlm", "--label", "Reflect-VLM-style (text-tiny)"),
             "text-tiny", ("baselines",)))
     return runs
 
@@ -118,8 +141,20 @@ def execute(spec: RunSpec, runs: Path, endpoint: str | None) -> None:
         fh.write(f"{spec.name}\t{spec.episodes}\t{time.perf_counter() - started:.0f}\n")
 
 
-def report(runs: Path, specs: list[RunSpec], which: str, out: Path, markdown: str, title: str, notes: Path | None):
-    folders = [str(runs / s.name) for s in specs if which in s.reports and (runs / s.name / "manifest.json").is_file()]
+def missing_runs(runs: Path, specs: list[RunSpec], which: str) -> list[str]:
+    """The runs of report `which` that have no run folder yet."""
+    return [s.name for s in specs if which in s.reports and not (runs / s.name / "manifest.json").is_file()]
+
+
+def report(runs: Path, specs: list[RunSpec], which: str, out: Path, markdown: str, title: str,
+           notes: Path | None) -> Path | None:
+    """Write report `which` from its run folders; None (and why, on stderr) when one of them does not exist."""
+    missing = missing_runs(runs, specs, which)
+    if missing:
+        print(f"{which} report not written (its documents keep their tables): no run folder for "
+              f"{', '.join(missing)} under {runs}", file=sys.stderr)
+        return None
+    folders = [str(runs / s.name) for s in specs if which in s.reports]
     subprocess.run([PY, "-m", "sim_harness", "report", *folders, "--out", str(out), "--markdown", markdown,
                     "--title", title, *(["--notes", str(notes)] if notes and notes.is_file() else [])],
                    cwd=ROOT, check=True)
@@ -185,15 +220,18 @@ def main() -> None:
                     process.wait()
 
     notes = ROOT / "docs" / "results-notes.md"
-    if any((args.runs / s.name / "manifest.json").is_file() for s in specs if "fit" in s.reports):
-        fit = report(args.runs, specs, "fit", ROOT / "docs" / "fit", "report.md",
-                     "Fit: the tiny planners on scenes they were trained on", None)
-        copy_table_into(fit, notes, FIT_MARKS)
+    for which, folder, title, marks in (
+            ("fit", "fit", "Fit: the tiny planners on scenes they were trained on", FIT_MARKS),
+            ("ood", "ood", "Within-family out-of-distribution suites", OOD_MARKS)):
+        written = report(args.runs, specs, which, ROOT / "docs" / folder, "report.md", title, None)
+        if written:
+            copy_table_into(written, notes, marks)
     report(args.runs, specs, "results", ROOT / "docs", "results.md", "Results: the tiny planners in the closed loop",
-           notes)
+           notes)  # after the notes' tables, which it includes
     baselines = report(args.runs, specs, "baselines", ROOT / "docs" / "baselines", "report.md",
                        "Baselines behind the /plan contract", None)
-    copy_table_into(baselines, ROOT / "docs" / "baselines.md", BASELINE_MARKS)
+    if baselines:
+        copy_table_into(baselines, ROOT / "docs" / "baselines.md", BASELINE_MARKS)
 
 
 if __name__ == "__main__":

@@ -68,3 +68,27 @@ def test_a_document_without_the_markers_is_refused_by_name(script, tmp_path):
     with pytest.raises(SystemExit, match=r"notes\.md has no <!-- fit-report:start -->"):
         script.copy_table_into(report, doc, script.FIT_MARKS)
     assert doc.read_text() == "no markers here\n"
+
+
+def test_the_ood_report_runs_four_planners_on_each_within_family_ood_suite(script):
+    specs = script.plan_runs(episodes=100, baseline_episodes=50, with_base=False)
+    ood = [s for s in specs if "ood" in s.reports]
+    suites = {s.command[s.command.index("--suite") + 1] for s in ood}
+    assert suites == {"containment/long_horizon", "containment/complex", "sorting/long_horizon", "sorting/complex"}
+    for suite in suites:
+        cell = [s for s in ood if s.command[s.command.index("--suite") + 1] == suite]
+        assert sorted(str(s.planner) for s in cell) == ["None", "apivot-tiny", "fast-downward", "text-tiny"]
+    assert all(s.reports == ("ood",) and s.episodes == 100 for s in ood)
+    assert len({s.name for s in specs}) == len(specs)  # one folder per run
+
+
+def test_a_report_with_a_run_not_yet_started_is_not_written(script, tmp_path, capsys):
+    specs = script.plan_runs(episodes=100, baseline_episodes=50, with_base=False)
+    fit = [s.name for s in specs if "fit" in s.reports]
+    (tmp_path / fit[0]).mkdir()
+    (tmp_path / fit[0] / "manifest.json").write_text("{}")
+    out = tmp_path / "out"
+    assert script.missing_runs(tmp_path, specs, "fit") == fit[1:]
+    assert script.report(tmp_path, specs, "fit", out, "report.md", "Fit", None) is None
+    assert not out.exists()
+    assert fit[1] in capsys.readouterr().err
