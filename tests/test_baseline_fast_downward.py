@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -196,3 +197,15 @@ def test_an_unparseable_goal_is_a_422_naming_the_problem(server, goal, message):
     assert error["code"] == "invalid_request" and error["field"] == "goal" and message in error["message"]
     with PlannerClient(server.url) as client, pytest.raises(UnprocessableRequestError, match=message):
         client.send(PlanRequest(**plan_body(goal=goal)))
+
+
+def test_solves_running_side_by_side_in_one_folder_keep_their_own_problems(planner):
+    # Two servers started in one folder, or one serving two Fast Downward planners: their solves overlap, and each
+    # must plan its own scene (the translator's output file once was shared, and plans named another scene's bowls).
+    two = request("Place bowl_1 and bowl_2 inside minifridge_1.",
+                  ["minifridge_1 door is closed", "bowl_1 is on counter_1", "bowl_2 is on counter_1"])
+    one = request("Place bottle_1 inside minifridge_1.", ["bottle_1 is on counter_1"])
+    expected = {id(two): plan_lines(planner.plan(two, IMAGE)), id(one): plan_lines(planner.plan(one, IMAGE))}
+    with ThreadPoolExecutor(8) as pool:
+        calls = [(req, pool.submit(planner.plan, req, IMAGE)) for req in [two, one] * 8]
+        assert [plan_lines(future.result()) for _, future in calls] == [expected[id(req)] for req, _ in calls]

@@ -22,7 +22,9 @@ Usage counts zero tokens; timing is real.
 from __future__ import annotations
 
 import itertools
+import os
 import random
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -248,7 +250,7 @@ class FastDownwardPlanner(Planner):
             timeout = min(timeout, deadline - time.monotonic())
             if timeout <= 0:
                 raise DeadlineExceeded()
-        with OneshotPlanner(name=ENGINE) as engine:
+        with _private_sas_file(OneshotPlanner(name=ENGINE)) as engine:
             result = engine.solve(problem, timeout=timeout)
         if result.status == Status.TIMEOUT:
             if deadline is not None and time.monotonic() >= deadline:
@@ -309,3 +311,19 @@ class FastDownwardPlanner(Planner):
         h = self.region_half_size
         u, v = (float(round(min(COORD_MAX, max(COORD_MIN, c + rng.uniform(-h, h))))) for c in (cu, cv))
         return Action(op="place", object=obj, target=target, point=(u, v))
+
+
+def _private_sas_file(engine):
+    """The engine with Fast Downward's translator output in the solve's own temporary folder (beside its plan file).
+    Left to the driver it is output.sas in the working directory, which every solve running at the same time in
+    the same folder (two servers, or two planners in one) overwrites: a search then reads another problem's task
+    and returns a plan naming objects this one does not have."""
+    base_cmd = engine._base_cmd
+
+    def with_sas_file(plan_filename: str) -> list[str]:
+        script, *options = base_cmd(plan_filename)[1:]
+        sas_file = os.path.join(os.path.dirname(plan_filename), "output.sas")
+        return [sys.executable, script, "--sas-file", sas_file, *options]
+
+    engine._base_cmd = with_sas_file
+    return engine
