@@ -67,51 +67,55 @@ class RunSpec:
     reports: tuple[str, ...]  # "results" and/or "baselines"
 
 
+def _spec(name: str, suite: str, n: int, reports: tuple[str, ...], planner: str | None, label: str,
+          *options: str) -> RunSpec:
+    """Run `name` on `suite`: the in-process expert when planner is None, else an eval against the hosted planner."""
+    command = ("expert" if planner is None else "eval", "--suite", suite, *options, "--label", label)
+    return RunSpec(f"{name}-{suite.replace('/', '-')}", n, command, planner, reports)
+
+
+def _expert(suite: str, n: int, reports: tuple[str, ...]) -> RunSpec:
+    return _spec("expert", suite, n, reports, None, "expert")
+
+
+def _apivot(mode: str, suite: str, n: int, reports: tuple[str, ...]) -> RunSpec:
+    return _spec(f"apivot-{mode}", suite, n, reports, "apivot-tiny", f"apivot-tiny ({mode})", "--mode", mode)
+
+
+def _text(suite: str, n: int, reports: tuple[str, ...]) -> RunSpec:
+    return _spec("text", suite, n, reports, "text-tiny", "text-tiny (text SFT)")
+
+
+def _fast_downward(suite: str, n: int, reports: tuple[str, ...]) -> RunSpec:
+    return _spec("fast-downward", suite, n, reports, "fast-downward", "Fast Downward")
+
+
 def plan_runs(episodes: int, baseline_episodes: int, with_base: bool) -> list[RunSpec]:
     runs = []
     for suite in RESULT_SUITES:
-        tag, both = suite.replace("/", "-"), suite in BASELINE_SUITES
+        both = suite in BASELINE_SUITES
         shared = ("results", "baselines") if both else ("results",)
         n = max(episodes, baseline_episodes) if both else episodes
-        runs.append(RunSpec(f"expert-{tag}", n, ("expert", "--suite", suite, "--label", "expert"), None, shared))
+        runs.append(_expert(suite, n, shared))
         for mode in ("adaptive", "always", "never", "oracle"):  # oracle: ground-truth future images (privileged)
-            runs.append(RunSpec(f"apivot-{mode}-{tag}", episodes, (
-                "eval", "--suite", suite, "--mode", mode, "--label", f"apivot-tiny ({mode})"), "apivot-tiny",
-                ("results",)))
-        runs.append(RunSpec(f"text-{tag}", n, ("eval", "--suite", suite, "--label", "text-tiny (text SFT)"),
-                            "text-tiny", shared))
+            runs.append(_apivot(mode, suite, episodes, ("results",)))
+        runs.append(_text(suite, n, shared))
         if with_base:
-            runs.append(RunSpec(f"base-{tag}", episodes, ("eval", "--suite", suite, "--label", "tiny base (no SFT)"),
-                                "tiny-base", ("results",)))
-    tag = FIT_SUITE.replace("/", "-")
-    runs.append(RunSpec(f"apivot-adaptive-{tag}", episodes, (
-        "eval", "--suite", FIT_SUITE, "--mode", "adaptive", "--label", "apivot-tiny (adaptive)"), "apivot-tiny",
-        ("fit",)))
-    runs.append(RunSpec(f"text-{tag}", episodes, ("eval", "--suite", FIT_SUITE, "--label", "text-tiny (text SFT)"),
-                        "text-tiny", ("fit",)))
+            runs.append(_spec("base", suite, episodes, ("results",), "tiny-base", "tiny base (no SFT)"))
+    runs += [_apivot("adaptive", FIT_SUITE, episodes, ("fit",)), _text(FIT_SUITE, episodes, ("fit",))]
     for suite in OOD_SUITES:
-        tag = suite.replace("/", "-")
-        runs.append(RunSpec(f"expert-{tag}", episodes, ("expert", "--suite", suite, "--label", "expert"), None,
-                            ("ood",)))
-        runs.append(RunSpec(f"apivot-adaptive-{tag}", episodes, (
-            "eval", "--suite", suite, "--mode", "adaptive", "--label", "apivot-tiny (adaptive)"), "apivot-tiny",
-            ("ood",)))
-        runs.append(RunSpec(f"text-{tag}", episodes, ("eval", "--suite", suite, "--label", "text-tiny (text SFT)"),
-                            "text-tiny", ("ood",)))
-        runs.append(RunSpec(f"fast-downward-{tag}", episodes, (
-            "eval", "--suite", suite, "--label", "Fast Downward"), "fast-downward", ("ood",)))
+        runs += [_expert(suite, episodes, ("ood",)), _apivot("adaptive", suite, episodes, ("ood",)),
+                 _text(suite, episodes, ("ood",)), _fast_downward(suite, episodes, ("ood",))]
     for suite in BASELINE_SUITES:
-        tag = suite.replace("/", "-")
-        runs.append(RunSpec(f"random-{tag}", baseline_episodes, ("eval", "--suite", suite, "--label", "random"),
-                            "random", ("baselines",)))
-        runs.append(RunSpec(f"fast-downward-{tag}", baseline_episodes, (
-            "eval", "--suite", suite, "--label", "Fast Downward"), "fast-downward", ("baselines",)))
-        runs.append(RunSpec(f"vlm-tamp-{tag}", baseline_episodes, (
-            "eval", "--suite", suite, "--harness-planner", "vlm_tamp", "--label", "VLM-TAMP-style (text-tiny)"),
-            "text-tiny", ("baselines",)))
-        runs.append(RunSpec(f"reflect-vlm-{tag}", baseline_episodes, (
-            "eval", "--suite", suite, "--harness-planner", "reflect_vlm", "--label", "Reflect-VLM-style (text-tiny)"),
-            "text-tiny", ("baselines",)))
+        baselines = ("baselines",)
+        runs += [
+            _spec("random", suite, baseline_episodes, baselines, "random", "random"),
+            _fast_downward(suite, baseline_episodes, baselines),
+            _spec("vlm-tamp", suite, baseline_episodes, baselines, "text-tiny", "VLM-TAMP-style (text-tiny)",
+                  "--harness-planner", "vlm_tamp"),
+            _spec("reflect-vlm", suite, baseline_episodes, baselines, "text-tiny", "Reflect-VLM-style (text-tiny)",
+                  "--harness-planner", "reflect_vlm"),
+        ]
     return runs
 
 

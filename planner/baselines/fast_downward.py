@@ -24,7 +24,6 @@ from __future__ import annotations
 import itertools
 import os
 import random
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -321,9 +320,9 @@ def _private_sas_file(engine):
     base_cmd = engine._base_cmd
 
     def with_sas_file(plan_filename: str) -> list[str]:
-        script, *options = base_cmd(plan_filename)[1:]
+        python, script, *options = base_cmd(plan_filename)
         sas_file = os.path.join(os.path.dirname(plan_filename), "output.sas")
-        return [sys.executable, script, "--sas-file", sas_file, *options]
+        return [python, script, "--sas-file", sas_file, *options]
 
     engine._base_cmd = with_sas_file
     return engine
