@@ -25,8 +25,8 @@ import numpy as np
 from sim_harness.evaluation.constraint_types import CONSTRAINT_TYPES, LABELS, UNCLASSIFIED, constraint_type
 from sim_harness.evaluation.records import EpisodeRecord, Manifest
 from sim_harness.evaluation.runlog import RunFolderError, read_episodes, read_manifest, read_steps
-from sim_harness.evaluation.stats import (place_landing_by_order, place_outcomes, success_by_goal_objects, summarize,
-                                         wilson_interval)
+from sim_harness.evaluation.stats import (place_landing_by_order, place_outcomes, sign_test_p, success_by_goal_objects,
+                                         summarize, wilson_interval)
 
 FAMILY_ORDER = ("containment", "sorting", "storing_leftovers")
 SPLIT_ORDER = ("id", "long_horizon", "complex", "train")
@@ -91,6 +91,59 @@ def load_runs(specs: Sequence[str]) -> list[Run]:
             )
         seen[key] = run.path
     return runs
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """Two runs on the same instances, episode by episode: where they agree, where each alone succeeds."""
+
+    suite: str
+    a: str  # labels
+    b: str
+    episodes: int  # instances both runs finished
+    both: int
+    only_a: int
+    only_b: int
+    neither: int
+
+    @property
+    def p_value(self) -> float:
+        return sign_test_p(self.only_a, self.only_b)
+
+    def as_dict(self) -> dict:
+        n = self.episodes
+        return {"suite": self.suite, "a": self.a, "b": self.b, "episodes": n, "both": self.both,
+                "only_a": self.only_a, "only_b": self.only_b, "neither": self.neither,
+                "success_a": (self.both + self.only_a) / n, "success_b": (self.both + self.only_b) / n,
+                "difference": (self.only_a - self.only_b) / n, "sign_test_p": self.p_value}
+
+
+def compare_runs(a: Run, b: Run) -> PairedComparison:
+    """Pair two runs' episodes by instance (the index within one suite and run seed) over those both finished.
+
+    Paired, two planners at 0.32 and 0.35 on the same 100 instances are told apart by the instances only one of
+    them solves, which is far less noisy than two Wilson intervals that overlap.
+    """
+    if a.suite != b.suite:
+        raise ReportError(f"{a.path} ran {a.suite} and {b.path} ran {b.suite}: only runs of one suite pair up")
+    seeds = {run.path: {e.seed for e in run.episodes} for run in (a, b)}
+    if len(seeds[a.path] | seeds[b.path]) != 1:
+        raise ReportError(f"{a.path} (seed {sorted(seeds[a.path])}) and {b.path} (seed {sorted(seeds[b.path])}) "
+                          f"ran different instances of {a.suite}: their run seeds differ")
+    by_index = {e.index: e for e in b.episodes}
+    pairs = [(e, by_index[e.index]) for e in a.episodes if e.index in by_index]
+    if not pairs:
+        raise ReportError(f"{a.path} and {b.path} have no finished episode of the same instance")
+    limits = {(ea.max_steps, eb.max_steps) for ea, eb in pairs if ea.max_steps != eb.max_steps}
+    if limits:
+        got = ", ".join(f"{x} against {y}" for x, y in sorted(limits))
+        raise ReportError(f"{a.path} and {b.path} ran with different step limits ({got}): not a paired comparison")
+    cells = [(ea.success, eb.success) for ea, eb in pairs]
+    return PairedComparison(
+        suite=a.suite, a=a.label, b=b.label, episodes=len(pairs),
+        both=cells.count((True, True)), only_a=cells.count((True, False)),
+        only_b=cells.count((False, True)), neither=cells.count((False, False)),
+    )
 
 
 def _suite_key(suite: str) -> tuple:

@@ -9,7 +9,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from sim_harness.evaluation.records import EpisodeRecord
-from sim_harness.evaluation.stats import Z_95, place_landing_by_order, success_by_goal_objects, summarize, wilson_interval
+from sim_harness.evaluation.stats import (Z_95, place_landing_by_order, sign_test_p, success_by_goal_objects, summarize,
+                                         wilson_interval)
 
 
 @pytest.mark.parametrize(
@@ -110,3 +111,24 @@ def test_success_by_goal_objects_and_place_landing_by_order():
                                             "3": {"successes": 1, "episodes": 1}}
     assert s["place_landing_by_order"][1] == {"landed_before": 1, "landed": 2, "tried": 4}
     assert place_landing_by_order([_episode(0, False, **kw)]) == [] and success_by_goal_objects([]) == {}
+
+
+@pytest.mark.parametrize(
+    "only_a, only_b, expected",
+    [  # two-sided exact binomial tests at 1/2 (scipy.stats.binomtest(k, n).pvalue)
+        (4, 2, 0.6875),
+        (8, 0, 0.0078125),
+        (5, 15, 0.04138946533203125),
+        (16, 8, 0.15158963203430176),
+        (3, 3, 1.0),
+        (0, 0, 1.0),
+    ],
+)
+def test_sign_test_matches_the_exact_binomial_test(only_a, only_b, expected):
+    assert sign_test_p(only_a, only_b) == pytest.approx(expected, rel=1e-12)
+    assert sign_test_p(only_b, only_a) == sign_test_p(only_a, only_b)
+
+
+def test_sign_test_refuses_negative_counts():
+    with pytest.raises(ValueError, match="only_b=-1"):
+        sign_test_p(2, -1)

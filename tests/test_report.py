@@ -9,29 +9,31 @@ from apivot_client.models import TraceStep, Usage
 from sim_harness.evaluation.records import EpisodeRecord, Manifest, StepRecord, StepResultRecord
 from sim_harness.evaluation.runlog import RunFolder
 from sim_harness.evaluation.stats import wilson_interval
-from sim_harness.report import ReportError, load_runs, progress_table, results_table, write_report
+from sim_harness.report import (ReportError, compare_runs, load_run, load_runs, progress_table, results_table,
+                                write_report)
 
 OPEN_STEP = "I open minifridge_1. The key constraint is an ordering dependency: the door must be open first."
 TIGHT_STEP = "I place bowl_1 inside minifridge_1. The key constraint is spatial capacity: it needs half the free space."
 LOOSE_STEP = "I place bowl_2 inside minifridge_1. No real constraint applies here, since there is room to spare."
 
 
-def make_run(path, label, suite, outcomes, *, tokens=0, vt_steps=None, occupancy=None, kind="endpoint"):
-    """A run folder whose episode i succeeded iff outcomes[i]; each episode made one planner call."""
+def make_run(path, label, suite, outcomes, *, tokens=0, vt_steps=None, occupancy=None, kind="endpoint", seed=0,
+             max_steps=6, indices=None):
+    """A run folder whose episode i (or indices[i]) succeeded iff outcomes[i]; each episode made one planner call."""
     family, _, split = suite.partition("/")
-    manifest = Manifest(kind=kind, label=label, config={"suite": suite, "seed": 0, "episodes": len(outcomes)},
+    manifest = Manifest(kind=kind, label=label, config={"suite": suite, "seed": seed, "episodes": len(outcomes)},
                         created="t", updated="t")
     with RunFolder(path) as run:
         run.open(manifest, resume=False, result_keys=("suite",))
-        for i, ok in enumerate(outcomes):
+        for i, ok in zip(indices or range(len(outcomes)), outcomes):
             trace = vt_steps or []
             steps = [StepRecord(episode=i, episode_id=f"{suite}/{i}", step=0, response_id=f"r{i}",
                                 returned_actions=["open(minifridge_1)"], executed_action="open(minifridge_1)",
                                 trace_steps=trace, usage=Usage(completion_tokens=tokens))]
             run.append(EpisodeRecord(
-                index=i, episode_id=f"{suite}/{i}", suite=suite, family=family, split=split, seed=0, planner_seed=i,
+                index=i, episode_id=f"{suite}/{i}", suite=suite, family=family, split=split, seed=seed, planner_seed=i,
                 success=ok, steps=1, planner_calls=1, failed_steps=0 if ok else 1, invalid_responses=0,
-                failure_reason=None if ok else "max_steps", max_steps=6, completion_tokens=tokens,
+                failure_reason=None if ok else "max_steps", max_steps=max_steps, completion_tokens=tokens,
                 trace_steps=len(trace), trace_steps_with_visual_thought=sum(t.visual_thought for t in trace),
                 occupancy_ratio=None if occupancy is None else occupancy[i],
             ), steps)
@@ -155,3 +157,58 @@ def test_where_episodes_stop_by_goal_size_and_place_order(tmp_path):
     # Read back from the steps of a run that did not record them: the same places, no goal sizes.
     assert rows[3].split(" | ")[3:] == ["—"] * 4 + landing[:-1] + [landing[-1] + " |"]
     assert "## Where episodes stop" in write_report([str(new)], tmp_path / "out").read_text()
+
+
+def test_two_runs_pair_by_instance_over_the_episodes_both_finished(tmp_path):
+    T, F = True, False
+    # Instances 0-5 in both; a's 6 and 7 have no partner (b stopped early) and must not count.
+    a = load_run(str(make_run(tmp_path / "a", "apivot", "containment/id", [T, T, F, T, F, F, T, T])))
+    b = load_run(str(make_run(tmp_path / "b", "text", "containment/id", [T, F, T, F, F, T])))
+    result = compare_runs(a, b)
+    assert (result.episodes, result.both, result.only_a, result.only_b, result.neither) == (6, 1, 2, 2, 1)
+    row = result.as_dict()
+    assert row["success_a"] == pytest.approx(3 / 6) and row["success_b"] == pytest.approx(3 / 6)
+    assert row["difference"] == 0 and row["sign_test_p"] == 1.0
+    # Pairing is by index, not by order in the file.
+    shuffled = load_run(str(make_run(tmp_path / "c", "text", "containment/id", [T, F, F, T, F, T],
+                                     indices=[5, 4, 3, 2, 1, 0])))
+    again = compare_runs(a, shuffled)
+    assert (again.both, again.only_a, again.only_b, again.neither) == (1, 2, 2, 1)
+    lopsided = compare_runs(load_run(str(make_run(tmp_path / "d", "x", "sorting/id", [T] * 8))),
+                            load_run(str(make_run(tmp_path / "e", "y", "sorting/id", [F] * 8))))
+    assert lopsided.only_a == 8 and lopsided.p_value == pytest.approx(0.0078125)
+
+
+@pytest.mark.parametrize("b_kwargs, message", [
+    ({"suite": "sorting/id"}, "only runs of one suite pair up"),
+    ({"seed": 1}, "their run seeds differ"),
+    ({"max_steps": 9}, r"different step limits \(6 against 9\)"),
+    ({"indices": [10, 11]}, "no finished episode of the same instance"),
+])
+def test_runs_that_do_not_pair_are_named(tmp_path, b_kwargs, message):
+    a = load_run(str(make_run(tmp_path / "a", "apivot", "containment/id", [True, False])))
+    suite = b_kwargs.pop("suite", "containment/id")
+    b = load_run(str(make_run(tmp_path / "b", "text", suite, [False, True], **b_kwargs)))
+    with pytest.raises(ReportError, match=message):
+        compare_runs(a, b)
+
+
+def test_compare_command_prints_the_pairing_as_json_on_its_last_line_and_names_a_bad_pair(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from sim_harness.cli import app, load_commands
+
+    load_commands()
+    a = make_run(tmp_path / "a", "apivot", "containment/id", [True, True, False])
+    b = make_run(tmp_path / "b", "text", "containment/id", [False, True, False])
+    result = CliRunner().invoke(app, ["compare", str(a), f"{b}=text-tiny"])
+    assert result.exit_code == 0, result.output
+    row = json.loads(result.output.strip().splitlines()[-1])
+    assert (row["a"], row["b"], row["only_a"], row["only_b"], row["both"], row["neither"]) == ("apivot", "text-tiny", 1, 0, 1, 1)
+    other = make_run(tmp_path / "c", "text", "sorting/id", [True])
+    bad = CliRunner().invoke(app, ["compare", str(a), str(other)])
+    assert bad.exit_code == 2 and "only runs of one suite pair up" in bad.output
+    missing = CliRunner().invoke(app, ["compare", str(a), str(tmp_path / "nothing")])
+    assert missing.exit_code == 2 and "nothing" in missing.output

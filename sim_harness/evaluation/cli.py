@@ -176,3 +176,25 @@ def report_command(
         raise typer.Exit(2)
     typer.echo(f"wrote {path}")
 
+
+
+@app.command("compare")
+def compare_command(
+    run_a: str = typer.Argument(..., help="Run folder A, DIR or DIR=LABEL."),
+    run_b: str = typer.Argument(..., help="Run folder B, DIR or DIR=LABEL, on the same suite and seed."),
+) -> None:
+    """Two runs paired by instance: episodes only one of them solves, and the exact sign test over those."""
+    import json
+
+    from sim_harness.report import ReportError, compare_runs, load_run
+
+    try:
+        result = compare_runs(load_run(run_a), load_run(run_b))
+    except ReportError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    row = result.as_dict()
+    typer.echo(f"{result.suite}, {result.episodes} instances both finished: {result.a} {row['success_a']:.2f}, "
+               f"{result.b} {row['success_b']:.2f}; both {result.both}, only {result.a} {result.only_a}, "
+               f"only {result.b} {result.only_b}, neither {result.neither}; sign test p = {result.p_value:.3f}")
+    typer.echo(json.dumps(row))

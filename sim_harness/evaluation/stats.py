@@ -37,6 +37,19 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> Optional[tuple[f
     return lo, hi
 
 
+def sign_test_p(only_a: int, only_b: int) -> float:
+    """Exact two-sided sign test over the discordant pairs of a paired comparison (1.0 when there are none).
+
+    Two planners run on the same instances differ only where one solves an instance the other does not; under
+    "neither is better" each such instance is a fair coin, so the p-value is a binomial tail at 1/2, doubled.
+    """
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"need non-negative counts, got only_a={only_a}, only_b={only_b}")
+    n = only_a + only_b
+    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
 def _mean(values: Iterable[float]) -> Optional[float]:
     values = list(values)
     return fmean(values) if values else None
