@@ -169,6 +169,7 @@ def test_two_runs_pair_by_instance_over_the_episodes_both_finished(tmp_path):
     row = result.as_dict()
     assert row["success_a"] == pytest.approx(3 / 6) and row["success_b"] == pytest.approx(3 / 6)
     assert row["difference"] == 0 and row["sign_test_p"] == 1.0
+    assert (row["suite"], row["episodes"], result.suite) == ("containment/id", 6, "containment/id")
     # Pairing is by index, not by order in the file.
     shuffled = load_run(str(make_run(tmp_path / "c", "text", "containment/id", [T, F, F, T, F, T],
                                      indices=[5, 4, 3, 2, 1, 0])))
@@ -177,6 +178,7 @@ def test_two_runs_pair_by_instance_over_the_episodes_both_finished(tmp_path):
     lopsided = compare_runs(load_run(str(make_run(tmp_path / "d", "x", "sorting/id", [T] * 8))),
                             load_run(str(make_run(tmp_path / "e", "y", "sorting/id", [F] * 8))))
     assert lopsided.only_a == 8 and lopsided.p_value == pytest.approx(0.0078125)
+    assert lopsided.as_dict()["difference"] == 1.0
 
 
 @pytest.mark.parametrize("b_kwargs, message", [
