@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 from PIL import Image
+from typer.testing import CliRunner
 
 from apivot_client.models import TraceStep, Usage
+from sim_harness.cli import app, load_commands
 from sim_harness.evaluation.records import EpisodeRecord, Manifest, StepRecord, StepResultRecord
 from sim_harness.evaluation.runlog import RunFolder
 from sim_harness.evaluation.stats import wilson_interval
@@ -196,12 +200,6 @@ def test_runs_that_do_not_pair_are_named(tmp_path, b_kwargs, message):
 
 
 def test_compare_command_prints_the_pairing_as_json_on_its_last_line_and_names_a_bad_pair(tmp_path):
-    import json
-
-    from typer.testing import CliRunner
-
-    from sim_harness.cli import app, load_commands
-
     load_commands()
     a = make_run(tmp_path / "a", "apivot", "containment/id", [True, True, False])
     b = make_run(tmp_path / "b", "text", "containment/id", [False, True, False])

@@ -177,7 +177,6 @@ def report_command(
     typer.echo(f"wrote {path}")
 
 
-
 @app.command("compare")
 def compare_command(
     run_a: str = typer.Argument(..., help="Run folder A, DIR or DIR=LABEL."),
