@@ -8,6 +8,7 @@
     python -m training probe --checkpoint checkpoints/apivot-tiny --data data/dev/containment-always --limit 100
     python -m training binding --checkpoint checkpoints/apivot-tiny --data data/dev/containment-id --limit 120
     python -m training placing --checkpoint checkpoints/apivot-tiny --data data/dev/containment-id --limit 120
+    python -m training seeing --checkpoint checkpoints/tiny-base --data data/dev/containment-id-perception --limit 60
 
 Exit codes: 0 done (or stages left for a later --stage), 2 a config, dataset or base model that cannot be used,
 130 stopped by SIGINT/SIGTERM after saving (run the same command again to resume), 1 anything else.
@@ -211,6 +212,34 @@ def placing(
     from .placing import placing as run_placing
 
     _held_object_probe(run_placing, held_object, checkpoint, data, limit, torch_threads, progress)
+
+
+@app.command()
+def seeing(
+    checkpoint: Annotated[Path, typer.Option(help="A model checkpoint folder (a base, or a planner on one).")],
+    data: Annotated[List[Path], typer.Option(help="A `datagen perception` folder of held-out renders (repeatable).")],
+    limit: Annotated[Optional[int], typer.Option(help="Examples to read, spread evenly over the data.")] = None,
+    torch_threads: Annotated[Optional[int], typer.Option(help="CPU threads of torch.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Seeing probe: teacher-forced, the digits of each movable object's point in a scene description, against a
+    blind guess of their mean (one JSON object)."""
+    from .data import DataError
+    from .evaluate import load_dataset_examples, select
+    from .seeing import seeing as run_seeing
+
+    from planner.manifest import ManifestError
+    from planner.modeling import ModelLoadError
+    from planner.registry import load_planner
+
+    _checked_reader_options(checkpoint, limit, torch_threads)
+    try:
+        examples = select([e for e in load_dataset_examples(data) if e.is_perception], limit)
+        planner = load_planner(checkpoint)
+        report = run_seeing(planner, examples, checkpoint=str(checkpoint), progress=progress)
+    except (DataError, ManifestError, ModelLoadError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(report.to_json())
 
 
 def _held_object_probe(run, held_object, checkpoint: Path, data: List[Path], limit: Optional[int],

@@ -319,5 +319,8 @@ def load_dataset_examples(folders: Sequence[str | Path]) -> list[TrainingExample
                 first = json.loads(fh.readline())
         except (OSError, json.JSONDecodeError) as exc:
             raise DataError(f"{folder}: not a finished dataset folder ({type(exc).__name__}: {exc})") from exc
-        out += load_examples([folder], prompt_style=first["style"], k=int(first["k"]))
+        if first.get("kind") == "perception":  # scene descriptions carry no prompt style or K
+            out += load_examples([folder], prompt_style="text", k=0)
+        else:
+            out += load_examples([folder], prompt_style=first["style"], k=int(first["k"]))
     return out
