@@ -57,9 +57,10 @@ def test_the_report_scores_constructed_readings_against_their_mean():
 
 @pytest.fixture(scope="module")
 def perception_data(training_data, tmp_path_factory) -> Path:
+    from sim_harness.datagen.perception import write_perception
+
     out = tmp_path_factory.mktemp("seeing") / "perception"
-    run_cli("sim_harness", "datagen", "perception", "--src", str(training_data["adaptive"].parent / "source"),
-            "--out", str(out))
+    write_perception(training_data["adaptive"].parent / "source", out)
     return out
 
 

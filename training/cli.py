@@ -235,6 +235,8 @@ def seeing(
     _checked_reader_options(checkpoint, limit, torch_threads)
     try:
         examples = select([e for e in load_dataset_examples(data) if e.is_perception], limit)
+        if not examples:  # before the model loads
+            raise DataError(f"{', '.join(map(str, data))}: no perception example; give a `datagen perception` folder")
         planner = load_planner(checkpoint)
         report = run_seeing(planner, examples, checkpoint=str(checkpoint), progress=progress)
     except (DataError, ManifestError, ModelLoadError, ValueError) as exc:
