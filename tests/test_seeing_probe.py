@@ -28,10 +28,10 @@ def test_movable_points_leave_out_the_counter_doors_and_holders_and_never_read_t
     assert [(DESCRIPTION[slice(*s.x)], DESCRIPTION[slice(*s.y)]) for s in spans] == [("658", "511"), ("42", "7")]
     assert movable_points("counter_1: [1, 2]\nminifridge_1: [3, 4] (door closed)") == []
     last = movable_points("box_1: [10, 20]")  # the last line, no newline after it
+    assert [(s.name, s.x, s.y) for s in last] == [("box_1", (8, 10), (12, 14))]
     # a door two lines on belongs to that line's container, not to the object before it
     assert [s.name for s in movable_points("bowl_9: [1, 2]\ncabinet_1: [5, 6] (door closed)\nbox_1: [7, 8]")] == \
         ["bowl_9", "box_1"]
-    assert [(s.name, s.x, s.y) for s in last] == [("box_1", (8, 10), (12, 14))]
 
 
 def test_the_report_scores_constructed_readings_against_their_mean():

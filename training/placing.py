@@ -94,6 +94,26 @@ def leading_digit_agrees(a: float, b: float) -> bool:
     return int(a) // 100 == int(b) // 100
 
 
+def same_cell(a: Sequence[float], b: Sequence[float]) -> bool:
+    """Whether two points fall in the same 100-unit cell on both axes."""
+    return leading_digit_agrees(a[0], b[0]) and leading_digit_agrees(a[1], b[1])
+
+
+def digit_token_ids(tokenizer, checkpoint: str) -> list[int]:
+    """The token of each digit 0-9; ValueError when the tokenizer has no single-digit tokens."""
+    ids = [tokenizer.convert_tokens_to_ids(d) for d in DIGITS]
+    if any(i is None or i == tokenizer.unk_token_id for i in ids):
+        raise ValueError(f"{checkpoint}: the tokenizer has no single-digit tokens; the probe reads one digit a token")
+    return ids
+
+
+def argmax_number(logits: torch.Tensor, positions: Sequence[int], digit_ids: Sequence[int]) -> int:
+    """The number the most likely digit at each of ``positions`` spells, teacher-forced (logits: [L, V]; the token
+    at position p is predicted at p - 1)."""
+    best = logits[[p - 1 for p in positions]][:, digit_ids].argmax(dim=-1).tolist()  # [digits of the number]
+    return int("".join(DIGITS[b] for b in best))
+
+
 def place_digits(collator: Collator, example, encoded) -> Optional[tuple[PlaceSpan, list[list[int]]]]:
     """The reference answer's first place and the positions in ``encoded.input_ids`` of its u and v digits (one list
     each, in order); None when the answer does not begin with a place onto a listed object."""
@@ -120,9 +140,6 @@ def summarize(readings: Sequence[PlaceReading], *, checkpoint: str) -> PlacingRe
     def share(flags) -> float:
         return sum(flags) / len(readings)
 
-    def same_cell(a, b) -> bool:
-        return leading_digit_agrees(a[0], b[0]) and leading_digit_agrees(a[1], b[1])
-
     errors = [math.dist(r.predicted, r.reference) for r in readings]
     copy_errors = [math.dist(r.listed, r.reference) for r in readings]
     return PlacingReport(
@@ -145,9 +162,7 @@ def placing(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tr
     bundle = planner.bundle
     tokenizer = bundle.processor.tokenizer
     collator = Collator.of(bundle)
-    digit_ids = [tokenizer.convert_tokens_to_ids(d) for d in DIGITS]
-    if any(i is None or i == tokenizer.unk_token_id for i in digit_ids):
-        raise ValueError(f"{checkpoint}: the tokenizer has no single-digit tokens; the probe reads one digit a token")
+    digit_ids = digit_token_ids(tokenizer, checkpoint)
     readings = []
     for example in tqdm(examples, desc="placing", disable=not progress, dynamic_ncols=True):
         if example.is_perception:
@@ -158,10 +173,7 @@ def placing(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tr
             continue
         place, positions = found
         logits = bundle.model(**model_inputs(collator.collate([encoded]))).logits[0]  # [L, V]
-        predicted = []
-        for at in positions:
-            best = logits[[p - 1 for p in at]][:, digit_ids].argmax(dim=-1).tolist()  # [digits of the number]
-            predicted.append(int("".join(DIGITS[b] for b in best)))
+        predicted = [argmax_number(logits, at, digit_ids) for at in positions]
         listed = next(o.point for o in example.record.objects if o.name == place.target)
         reference = tuple(int(example.record.trace[a:b]) for a, b in (place.u, place.v))
         readings.append(PlaceReading(tuple(predicted), reference, (listed[0], listed[1])))

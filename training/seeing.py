@@ -28,7 +28,7 @@ from typing import Sequence
 import torch
 
 from .collator import END_OF_TURN, Collator, model_inputs
-from .placing import DIGITS, MARGIN, digit_positions, leading_digit_agrees
+from .placing import MARGIN, argmax_number, digit_positions, digit_token_ids, same_cell
 
 POINT_LINE = re.compile(r"^(\w+): \[(\d+), (\d+)\]", re.M)
 HOLDS_LINE = re.compile(r"^(\w+) holds: ", re.M)
@@ -87,8 +87,7 @@ def summarize(readings: Sequence[PointReading], *, checkpoint: str, examples: in
 
     def figures(points) -> tuple[float, float, float]:
         errors = [math.dist(p, r.reference) for p, r in zip(points, readings)]
-        cells = [leading_digit_agrees(p[0], r.reference[0]) and leading_digit_agrees(p[1], r.reference[1])
-                 for p, r in zip(points, readings)]
+        cells = [same_cell(p, r.reference) for p, r in zip(points, readings)]
         return statistics.median(errors), sum(e <= MARGIN for e in errors) / len(errors), sum(cells) / len(cells)
 
     seen = figures([r.predicted for r in readings])
@@ -106,9 +105,7 @@ def seeing(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tru
     bundle = planner.bundle
     tokenizer = bundle.processor.tokenizer
     collator = Collator.of(bundle)
-    digit_ids = [tokenizer.convert_tokens_to_ids(d) for d in DIGITS]
-    if any(i is None or i == tokenizer.unk_token_id for i in digit_ids):
-        raise ValueError(f"{checkpoint}: the tokenizer has no single-digit tokens; the probe reads one digit a token")
+    digit_ids = digit_token_ids(tokenizer, checkpoint)
     readings, read_examples = [], 0
     for example in tqdm(examples, desc="seeing", disable=not progress, dynamic_ncols=True):
         if not example.is_perception:
@@ -121,13 +118,10 @@ def seeing(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tru
                             return_offsets_mapping=True)["offset_mapping"]
         logits = bundle.model(**model_inputs(collator.collate([encoded]))).logits[0]  # [L, V]
         for span in spans:
-            point = []
-            for chars in (span.x, span.y):
-                at = [encoded.prompt_length + i for i in digit_positions(offsets, chars)]
-                best = logits[[p - 1 for p in at]][:, digit_ids].argmax(dim=-1).tolist()  # [digits of the number]
-                point.append(int("".join(DIGITS[b] for b in best)))
+            x, y = (argmax_number(logits, [encoded.prompt_length + i for i in digit_positions(offsets, chars)],
+                                  digit_ids) for chars in (span.x, span.y))
             reference = tuple(int(example.record.answer[a:b]) for a, b in (span.x, span.y))
-            readings.append(PointReading(predicted=(point[0], point[1]), reference=reference))
+            readings.append(PointReading(predicted=(x, y), reference=reference))
         read_examples += 1
     if not readings:
         raise ValueError(f"{checkpoint}: no perception example describes a movable object; give a `datagen "
