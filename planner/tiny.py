@@ -282,12 +282,15 @@ def build_tiny_checkpoint(
     *,
     seed: int = 0,
     corpus: Optional[Sequence[str]] = None,
+    tokenizer_from: str | Path | None = None,
     overwrite: bool = False,
 ) -> Path:
     """Write a complete tiny checkpoint (``planner.json``, ``base/``, ``f_phi.safetensors``) to ``out_dir``.
 
     It is built in a temporary sibling folder and renamed into place, so a half-written checkpoint never exists
     under ``out_dir``. ``corpus`` defaults to ``default_corpus``; the weights come from ``torch.manual_seed(seed)``.
+    ``tokenizer_from`` (a base folder) reuses that tokenizer instead of training one, so that a base with another
+    architecture reads the same token ids as the one it is compared with.
     """
     out_dir = Path(out_dir)
     if not isinstance(spec, TinySpec):
@@ -297,7 +300,7 @@ def build_tiny_checkpoint(
     tmp = out_dir.with_name(f".{out_dir.name}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        _write_checkpoint(tmp, spec, seed, corpus)
+        _write_checkpoint(tmp, spec, seed, corpus, tokenizer_from)
         if out_dir.exists():
             shutil.rmtree(out_dir)
         tmp.rename(out_dir)
@@ -306,9 +309,14 @@ def build_tiny_checkpoint(
     return out_dir
 
 
-def _write_checkpoint(root: Path, spec: TinySpec, seed: int, corpus: Optional[Sequence[str]]) -> None:
-    texts = list(corpus) if corpus is not None else default_corpus(spec.corpus_size, seed=seed, k=spec.num_latent_tokens)
-    tokenizer = train_tokenizer(texts, spec.tokenizer_vocab_size)
+def _write_checkpoint(
+    root: Path, spec: TinySpec, seed: int, corpus: Optional[Sequence[str]], tokenizer_from: str | Path | None
+) -> None:
+    if tokenizer_from is not None:
+        tokenizer = PreTrainedTokenizerFast.from_pretrained(str(tokenizer_from))
+    else:
+        texts = list(corpus) if corpus is not None else default_corpus(spec.corpus_size, seed=seed, k=spec.num_latent_tokens)
+        tokenizer = train_tokenizer(texts, spec.tokenizer_vocab_size)
     processor = build_processor(tokenizer, spec)
     config = build_model_config(spec, tokenizer)
 
@@ -354,11 +362,13 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         out: Path = typer.Option(..., help="Folder to write the checkpoint to."),
         config: Path = typer.Option(DEFAULT_CONFIG, help="Tiny model config (JSON)."),
         seed: int = typer.Option(0, help="Seed of the random weights and of the tokenizer corpus."),
+        tokenizer_from: Optional[Path] = typer.Option(
+            None, help="A base folder whose tokenizer to reuse instead of training one (same token ids)."),
         overwrite: bool = typer.Option(False, help="Replace an existing folder."),
     ) -> None:
         """Build a tiny, UNTRAINED Qwen3-VL planner checkpoint offline."""
         try:
-            path = build_tiny_checkpoint(out, config, seed=seed, overwrite=overwrite)
+            path = build_tiny_checkpoint(out, config, seed=seed, tokenizer_from=tokenizer_from, overwrite=overwrite)
         except (FileExistsError, ValueError, OSError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)

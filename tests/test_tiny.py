@@ -87,6 +87,32 @@ def test_cli_builds_a_checkpoint(tmp_path, capsys):
     assert again.value.code == 2 and "already exists" in capsys.readouterr().err
 
 
+def test_tokenizer_from_reuses_a_bases_tokenizer_under_another_architecture(tmp_path, capsys):
+    """An architecture experiment changes the model, not the token ids: --tokenizer-from copies the shipped base's."""
+    import json
+
+    from planner.tiny import main
+
+    shipped = REPO / "checkpoints" / "tiny-base" / "base"
+    config = json.loads((REPO / "configs" / "tiny" / "model.json").read_text())
+    config["vision_config"]["hidden_size"] = 96
+    (tmp_path / "wide.json").write_text(json.dumps(config))
+    with pytest.raises(SystemExit) as done:
+        main(["--out", str(tmp_path / "wide"), "--config", str(tmp_path / "wide.json"),
+              "--tokenizer-from", str(shipped)])
+    assert done.value.code == 0
+    base = tmp_path / "wide" / "base"
+    assert (base / "tokenizer.json").read_bytes() == (shipped / "tokenizer.json").read_bytes()
+    built, ours = json.loads((base / "config.json").read_text()), json.loads((shipped / "config.json").read_text())
+    assert built["vision_config"]["hidden_size"] == 96 and ours["vision_config"]["hidden_size"] == 64
+    assert built["text_config"]["vocab_size"] == ours["text_config"]["vocab_size"]
+    assert built["image_token_id"] == ours["image_token_id"]
+    with pytest.raises(SystemExit) as missing:
+        main(["--out", str(tmp_path / "none"), "--tokenizer-from", str(tmp_path / "nowhere")])
+    assert missing.value.code == 2 and "nowhere" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()
+
+
 def test_tokenizer_has_qwen_and_visual_thought_tokens_as_single_ids():
     tokenizer = train_tokenizer(default_corpus(20), 600)
     for token in QWEN_SPECIAL_TOKENS + QWEN_THINK_TOKENS + (VT_START, VT_PAD, VT_END):
