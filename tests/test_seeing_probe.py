@@ -53,6 +53,55 @@ def test_the_report_scores_constructed_readings_against_their_mean():
     assert report.blind_within_margin == pytest.approx(1 / 6) and report.blind_lead_top1 == pytest.approx(2 / 6)
     assert json.loads(report.to_json())["objects"] == 6
     assert MARGIN == 36
+    # no kind given: each point is the only one of its kind, so the kind figures are the named ones
+    assert (report.several_of_kind, report.kind_error_median, report.kind_within_margin) == \
+        (0.0, report.error_median, report.within_margin)
+    assert (report.blind_kind_error_median, report.blind_kind_within_margin) == \
+        (report.blind_error_median, report.blind_within_margin)
+
+
+def test_the_kind_figures_score_each_point_against_the_nearest_object_of_its_kind():
+    bowls = ((100, 100), (500, 500), (900, 120))
+    readings = [
+        PointReading(predicted=(500, 510), reference=(100, 100), kind=bowls),  # on bowl 2, named bowl 1: 10 off
+        PointReading(predicted=(130, 100), reference=(500, 500), kind=bowls),  # 30 from bowl 1
+        PointReading(predicted=(700, 300), reference=(900, 120), kind=bowls),  # nearest is bowl 2, 283 off
+        PointReading(predicted=(300, 300), reference=(300, 340), kind=((300, 340),)),  # alone of its kind: 40 off
+    ]
+    report = summarize(readings, checkpoint="c", examples=2)
+    assert report.several_of_kind == pytest.approx(3 / 4)
+    assert report.kind_error_median == pytest.approx((30 + 40) / 2)
+    assert report.kind_within_margin == pytest.approx(2 / 4)
+    named = sorted(math.dist(r.predicted, r.reference) for r in readings)
+    assert report.error_median == pytest.approx((named[1] + named[2]) / 2) and report.within_margin == 0.0
+    mean = (450.0, 265.0)
+    blind = sorted(min(math.dist(mean, q) for q in r.kind) for r in readings)
+    assert report.blind_kind_error_median == pytest.approx((blind[1] + blind[2]) / 2)
+    assert report.blind_kind_within_margin == 0.0
+
+
+def test_left_to_right_lists_each_kinds_objects_by_x_where_the_kind_stood():
+    from apivot_client.models import SceneObject
+    from sim_harness.datagen.perception import describe, kind_of, left_to_right
+    from sim_harness.datagen.records import StateRecord
+
+    objects = [SceneObject(name=n, point=p) for n, p in (
+        ("counter_1", (492, 585)), ("bowl_1", (420, 662)), ("jar_1", (658, 511)), ("bowl_2", (170, 536)),
+        ("bowl_3", (299, 596)), ("box_1", (300, 100)), ("box_2", (300, 50)))]
+    assert [o.name for o in left_to_right(objects)] == \
+        ["counter_1", "bowl_2", "jar_1", "bowl_3", "bowl_1", "box_2", "box_1"]  # x, then y for box_1 and box_2
+    assert (kind_of("bowl_12"), kind_of("soup_can_1"), kind_of("counter")) == ("bowl", "soup_can", "counter")
+    state = StateRecord(t=0, image="i.png", objects=objects, constraints=["bowl_3 is inside box_1"])
+    scene, ordered = describe(state, None), describe(state, None, "left-to-right")
+    assert scene.splitlines()[1] == "bowl_1: [420, 662]" and ordered.splitlines()[1] == "bowl_2: [170, 536]"
+    assert sorted(scene.splitlines()) == sorted(ordered.splitlines())  # the same facts, reordered
+
+
+def test_the_perception_command_names_a_wrong_order(training_data, tmp_path):
+    result = run_cli("sim_harness", "datagen", "perception", "--src", str(training_data["adaptive"].parent / "source"),
+                     "--out", str(tmp_path / "p"), "--order", "diagonal", check=False)
+    assert result.returncode == 2 and "order must be one of scene, left-to-right" in result.stderr
+    assert not (tmp_path / "p" / "examples.jsonl").exists()
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +151,7 @@ def test_the_command_reports_the_base_against_the_blind_guess(perception_data, t
     mean = (statistics.fmean(r[0] for r in references), statistics.fmean(r[1] for r in references))
     assert report["blind_error_median"] == pytest.approx(statistics.median(math.dist(mean, r) for r in references))
     assert 0.0 <= report["within_margin"] <= 1.0 and report["error_median"] >= 0.0
+    assert report["kind_error_median"] <= report["error_median"] and 0.0 < report["several_of_kind"] < 1.0
     not_perception = run_cli("training", "seeing", "--checkpoint", str(SHIPPED_BASE), "--data",
                              str(training_data["text"]), check=False)
     assert not_perception.returncode == 2 and "no perception example" in not_perception.stderr

@@ -11,7 +11,11 @@ nothing).
   its argmax digits spell; ``within_margin``: the share within ``MARGIN`` (the room a reference place has on every
   side); ``lead_top1``: the share whose leading digits of x and y are both right (the 100-unit cell);
 - ``blind_error_median`` / ``blind_within_margin`` / ``blind_lead_top1``: the same for the mean of the probe set's
-  movable points, what a model that ignores the image but knows where objects tend to stand scores.
+  movable points, what a model that ignores the image but knows where objects tend to stand scores;
+- ``several_of_kind``: the share of points whose kind has other movable objects in the scene (bowl_1 beside bowl_2:
+  they differ by a random colour, so in the scene's order the image does not say which is which);
+  ``kind_error_median`` / ``kind_within_margin`` (and ``blind_kind_*``): the distance to the nearest movable object
+  of the point's kind instead, which the image does answer in any order.
 
     python -m training seeing --checkpoint checkpoints/tiny-base --data data/dev/containment-id-perception --limit 60
 """
@@ -26,6 +30,8 @@ from dataclasses import asdict, dataclass
 from typing import Sequence
 
 import torch
+
+from sim_harness.datagen.perception import kind_of
 
 from .collator import END_OF_TURN, Collator, model_inputs
 from .placing import MARGIN, argmax_number, digit_positions, digit_token_ids, same_cell
@@ -45,6 +51,11 @@ class SeeingReport:
     blind_error_median: float
     blind_within_margin: float
     blind_lead_top1: float
+    several_of_kind: float
+    kind_error_median: float
+    kind_within_margin: float
+    blind_kind_error_median: float
+    blind_kind_within_margin: float
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -75,10 +86,16 @@ def movable_points(answer: str) -> list[PointSpan]:
 
 @dataclass(frozen=True)
 class PointReading:
-    """One movable object read: the point its argmax digits spell and the reference point."""
+    """One movable object read: the point its argmax digits spell, the reference point, and the reference points of
+    every movable object of its kind in the scene (its own among them)."""
 
     predicted: tuple[int, int]
     reference: tuple[int, int]
+    kind: tuple[tuple[int, int], ...] = ()
+
+    @property
+    def kind_points(self) -> tuple[tuple[int, int], ...]:
+        return self.kind or (self.reference,)
 
 
 def summarize(readings: Sequence[PointReading], *, checkpoint: str, examples: int) -> SeeingReport:
@@ -90,11 +107,19 @@ def summarize(readings: Sequence[PointReading], *, checkpoint: str, examples: in
         cells = [same_cell(p, r.reference) for p, r in zip(points, readings)]
         return statistics.median(errors), sum(e <= MARGIN for e in errors) / len(errors), sum(cells) / len(cells)
 
-    seen = figures([r.predicted for r in readings])
-    blind = figures([mean] * len(readings))
+    def kind_figures(points) -> tuple[float, float]:
+        errors = [min(math.dist(p, q) for q in r.kind_points) for p, r in zip(points, readings)]
+        return statistics.median(errors), sum(e <= MARGIN for e in errors) / len(errors)
+
+    predicted, blind_points = [r.predicted for r in readings], [mean] * len(readings)
+    seen, blind = figures(predicted), figures(blind_points)
+    seen_kind, blind_kind = kind_figures(predicted), kind_figures(blind_points)
     return SeeingReport(checkpoint=checkpoint, examples=examples, objects=len(readings),
                         error_median=seen[0], within_margin=seen[1], lead_top1=seen[2],
-                        blind_error_median=blind[0], blind_within_margin=blind[1], blind_lead_top1=blind[2])
+                        blind_error_median=blind[0], blind_within_margin=blind[1], blind_lead_top1=blind[2],
+                        several_of_kind=sum(len(r.kind_points) > 1 for r in readings) / len(readings),
+                        kind_error_median=seen_kind[0], kind_within_margin=seen_kind[1],
+                        blind_kind_error_median=blind_kind[0], blind_kind_within_margin=blind_kind[1])
 
 
 @torch.inference_mode()
@@ -117,11 +142,13 @@ def seeing(planner, examples: Sequence, *, checkpoint: str, progress: bool = Tru
         offsets = tokenizer(example.record.answer + END_OF_TURN, add_special_tokens=False,
                             return_offsets_mapping=True)["offset_mapping"]
         logits = bundle.model(**model_inputs(collator.collate([encoded]))).logits[0]  # [L, V]
+        answer = example.record.answer
+        points = {span.name: tuple(int(answer[a:b]) for a, b in (span.x, span.y)) for span in spans}
         for span in spans:
             x, y = (argmax_number(logits, [encoded.prompt_length + i for i in digit_positions(offsets, chars)],
                                   digit_ids) for chars in (span.x, span.y))
-            reference = tuple(int(example.record.answer[a:b]) for a, b in (span.x, span.y))
-            readings.append(PointReading(predicted=(x, y), reference=reference))
+            kind = tuple(q for name, q in points.items() if kind_of(name) == kind_of(span.name))
+            readings.append(PointReading(predicted=(x, y), reference=points[span.name], kind=kind))
         read_examples += 1
     if not readings:
         raise ValueError(f"{checkpoint}: no perception example describes a movable object; give a `datagen "

@@ -134,13 +134,15 @@ def perception(
     src: Annotated[Path, typer.Option(help="A generated dataset folder.")],
     out: Annotated[Path, typer.Option(help="Where to write the perception examples.")],
     n: Annotated[Optional[int], typer.Option(help="Examples (default: one per rendered state of every demonstration).")] = None,
+    order: Annotated[str, typer.Option(help="Order of the point lines: scene (the scene's), or left-to-right (each "
+                                            "kind's objects by x, which the image shows).")] = "scene",
 ) -> None:
     """Write scene-description examples (object points, contents, where a held object fits) from a dataset's
     rendered states, for pretraining a base that sees; no simulation, images are linked."""
     from .perception import write_perception
 
     try:
-        stats = write_perception(src, out, n=n)
+        stats = write_perception(src, out, n=n, order=order)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(json.dumps(stats))
