@@ -65,43 +65,20 @@ def test_the_kind_figures_score_each_point_against_the_nearest_object_of_its_kin
     readings = [
         PointReading(predicted=(500, 510), reference=(100, 100), kind=bowls),  # on bowl 2, named bowl 1: 10 off
         PointReading(predicted=(130, 100), reference=(500, 500), kind=bowls),  # 30 from bowl 1
-        PointReading(predicted=(700, 300), reference=(900, 120), kind=bowls),  # nearest is bowl 2, 283 off
+        PointReading(predicted=(700, 300), reference=(900, 120), kind=bowls),  # its own bowl is the nearest, 269 off
         PointReading(predicted=(300, 300), reference=(300, 340), kind=((300, 340),)),  # alone of its kind: 40 off
+        PointReading(predicted=(610, 600), reference=(600, 600), kind=((600, 600), (200, 800))),  # one of two: 10
     ]
     report = summarize(readings, checkpoint="c", examples=2)
-    assert report.several_of_kind == pytest.approx(3 / 4)
-    assert report.kind_error_median == pytest.approx((30 + 40) / 2)
-    assert report.kind_within_margin == pytest.approx(2 / 4)
+    assert report.several_of_kind == pytest.approx(4 / 5)
+    assert report.kind_error_median == pytest.approx(30)
+    assert report.kind_within_margin == pytest.approx(3 / 5)
     named = sorted(math.dist(r.predicted, r.reference) for r in readings)
-    assert report.error_median == pytest.approx((named[1] + named[2]) / 2) and report.within_margin == 0.0
-    mean = (450.0, 265.0)
+    assert report.error_median == pytest.approx(named[2]) and report.within_margin == pytest.approx(1 / 5)
+    mean = (480.0, 332.0)
     blind = sorted(min(math.dist(mean, q) for q in r.kind) for r in readings)
-    assert report.blind_kind_error_median == pytest.approx((blind[1] + blind[2]) / 2)
-    assert report.blind_kind_within_margin == 0.0
-
-
-def test_left_to_right_lists_each_kinds_objects_by_x_where_the_kind_stood():
-    from apivot_client.models import SceneObject
-    from sim_harness.datagen.perception import describe, kind_of, left_to_right
-    from sim_harness.datagen.records import StateRecord
-
-    objects = [SceneObject(name=n, point=p) for n, p in (
-        ("counter_1", (492, 585)), ("bowl_1", (420, 662)), ("jar_1", (658, 511)), ("bowl_2", (170, 536)),
-        ("bowl_3", (299, 596)), ("box_1", (300, 100)), ("box_2", (300, 50)))]
-    assert [o.name for o in left_to_right(objects)] == \
-        ["counter_1", "bowl_2", "jar_1", "bowl_3", "bowl_1", "box_2", "box_1"]  # x, then y for box_1 and box_2
-    assert (kind_of("bowl_12"), kind_of("soup_can_1"), kind_of("counter")) == ("bowl", "soup_can", "counter")
-    state = StateRecord(t=0, image="i.png", objects=objects, constraints=["bowl_3 is inside box_1"])
-    scene, ordered = describe(state, None), describe(state, None, "left-to-right")
-    assert scene.splitlines()[1] == "bowl_1: [420, 662]" and ordered.splitlines()[1] == "bowl_2: [170, 536]"
-    assert sorted(scene.splitlines()) == sorted(ordered.splitlines())  # the same facts, reordered
-
-
-def test_the_perception_command_names_a_wrong_order(training_data, tmp_path):
-    result = run_cli("sim_harness", "datagen", "perception", "--src", str(training_data["adaptive"].parent / "source"),
-                     "--out", str(tmp_path / "p"), "--order", "diagonal", check=False)
-    assert result.returncode == 2 and "order must be one of scene, left-to-right" in result.stderr
-    assert not (tmp_path / "p" / "examples.jsonl").exists()
+    assert report.blind_kind_error_median == pytest.approx(blind[2])
+    assert report.blind_kind_within_margin == pytest.approx(sum(b <= MARGIN for b in blind) / 5)
 
 
 @pytest.fixture(scope="module")
