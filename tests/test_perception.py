@@ -41,6 +41,7 @@ def test_a_state_is_described_point_by_point_then_contents_then_the_held_objects
     # no fit without a place of the held object next
     assert describe(STATE, "pick(jar_1)") == points_and_contents
     assert describe(STATE, "place(jar_1, counter_1, 500, 600)") == points_and_contents
+    assert describe(STATE, "place(bowl_9, minifridge_1, 500, 600)") == points_and_contents  # not a valid action
     closed = StateRecord(t=0, image="i.png", objects=_objects(("minifridge_1", (818.0, 522.0))),
                          constraints=["minifridge_1 door is closed"])
     assert describe(closed, None) == "minifridge_1: [818, 522] (door closed)"
