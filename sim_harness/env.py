@@ -134,6 +134,12 @@ class KitchenEnv:
         self._toppled: set[str] = set()  # while a settled state is judged: bodies no longer upright
         self._samples = {o.name: self._underside_samples(o) for o in self.scene.objects if o.movable}
         self._mass = {o.name: mass_properties(o) for o in self.scene.objects if o.movable}
+        # A downward ray from above the lowest top of the fixed bodies (the counter's) first hits an up-facing
+        # surface no lower than that top, so such a landing ray ends 5 cm under it: the same hits, at a third of the
+        # cost of a ray through the counter's box to the ground. (A point on the counter's front face starts its
+        # rays lower; those still go to the ground.)
+        self._lowest_top = min(float(self.aabb(o.name)[1][2]) for o in self.scene.objects if not o.movable)
+        self._ray_floor = self._lowest_top - 0.05
 
     # -- lifecycle ---------------------------------------------------------------------------------------------
 
@@ -358,9 +364,11 @@ class KitchenEnv:
                                                   physicsClientId=env._client)
             try:
                 yield
-            finally:
+            finally:  # back where the env's poses (and their cached AABBs) already say they are
                 for n in names:
-                    env._set_pose(n, saved[n])
+                    x, y, z, yaw = saved[n]
+                    p.resetBasePositionAndOrientation(env._bodies[n], (x, y, z), _quat(yaw),
+                                                      physicsClientId=env._client)
 
         return cm()
 
@@ -642,8 +650,8 @@ class KitchenEnv:
                 break
             self._shift(moving, np.array([0.0, 0.0, REST_GAP - gap]))
         com = self.centre_of_mass(moving)
-        margin = geometry.support_margin(contacts, com, CONTACT_RADIUS)
-        needed = min(STABILITY_MARGIN, 0.5 * geometry.support_depth(contacts, CONTACT_RADIUS))
+        margin, depth = geometry.support_margin_and_depth(contacts, com, CONTACT_RADIUS)
+        needed = min(STABILITY_MARGIN, 0.5 * depth)
         if margin < needed:
             load = " with what it carries" if len(moving) > 1 else ""
             return StepResult(False, f"{name} would not rest stably on {support}: its centre of mass{load} is "
@@ -701,8 +709,9 @@ class KitchenEnv:
         open container's rim rather than its floor."""
         offsets, lift = self._samples[name]
         pts = offsets + np.array([x, y])
-        starts = [(px, py, start_z) for px, py in pts]
-        ends = [(px, py, -1.0) for px, py in pts]
+        starts = np.column_stack([pts, np.full(len(pts), start_z)]).tolist()
+        end_z = self._ray_floor if start_z > self._lowest_top else -1.0
+        ends = np.column_stack([pts, np.full(len(pts), end_z)]).tolist()
         with self._parked(self.held()):
             hits = p.rayTestBatch(starts, ends, physicsClientId=self._client)
         uids = np.array([h[0] for h in hits])

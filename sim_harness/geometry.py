@@ -391,7 +391,9 @@ def fit_in_disk(footprint: Footprint, cx: float, cy: float, radius: float, aim: 
 def convex_hull(points: np.ndarray) -> np.ndarray:
     """The convex hull (counter-clockwise, no repeated or collinear vertices) of (N, 2) points: (M, 2), M <= N;
     one point or a segment's two ends when the points do not span an area."""
-    pts = np.unique(np.asarray(points, dtype=float).reshape(-1, 2), axis=0)  # sorted by x, then y
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]  # sorted by x, then y (np.unique(axis=0) is several times slower)
+    pts = pts[np.r_[True, np.any(pts[1:] != pts[:-1], axis=1)]] if len(pts) else pts
     if len(pts) <= 2:
         return pts
     # A hull vertex is the lowest or the highest point of its x: keep those (contacts come in grid columns).
@@ -436,3 +438,10 @@ def support_depth(contacts: np.ndarray, radius: float) -> float:
     """How deep inside its own support region the region's centroid lies (a measure of the region's size)."""
     hull = convex_hull(contacts)
     return _hull_margin(hull, hull.mean(axis=0), radius)
+
+
+def support_margin_and_depth(contacts: np.ndarray, point: tuple[float, float], radius: float) -> tuple[float, float]:
+    """``support_margin`` and ``support_depth`` of the same contacts, their hull computed once (every simulated
+    place asks for both)."""
+    hull = convex_hull(contacts)
+    return _hull_margin(hull, np.asarray(point, dtype=float), radius), _hull_margin(hull, hull.mean(axis=0), radius)

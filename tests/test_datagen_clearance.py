@@ -70,3 +70,57 @@ def test_widened_places_have_more_room_than_the_experts_and_sit_nearer_the_targe
                     expert_dist += d
     assert widened_room > expert_room
     assert widened_dist < expert_dist
+
+
+def test_the_margin_is_the_distance_to_the_nearest_failing_grid_point():
+    from sim_harness.datagen.clearance import _Landing
+
+    cells = [(i * SEARCH.step, j * SEARCH.step) for i in range(-5, 6) for j in range(-5, 6)]
+    within = sorted(math.hypot(*c) for c in cells if 0 < math.hypot(*c) <= SEARCH.enough)
+    assert [d for d, _ in SEARCH.neighbourhood] == within  # every grid point that near, nearest first
+    with KitchenEnv(make_instance("containment/train", 2, 0), image_size=64) as env:
+        plan = ExpertPlanner().plan(env)
+        first_place = next(i for i, a in enumerate(plan) if a.op == "place")
+        _replay(env, plan[:first_place])
+        landing = _Landing(env, plan[first_place])
+        u, v = env.label_point(plan[first_place].target)
+        margins = []
+        for k in range(-12, 13):  # across the target, from outside it to outside it
+            point = (float(round(u + 8 * k)), float(round(v)))
+            brute = min((math.hypot(du, dv) for _, (du, dv) in SEARCH.neighbourhood
+                         if not landing.ok((point[0] + du, point[1] + dv))), default=SEARCH.enough)
+            margins.append(landing.margin(point, SEARCH))
+            assert margins[-1] == brute, point
+        assert min(margins) == 8.0 and max(margins) == SEARCH.enough  # the line met an edge, and room to spare
+        assert len(set(margins)) >= 5
+
+
+@pytest.mark.parametrize("suite, index", [("containment/train", 1), ("sorting/train", 2)])
+def test_landing_rays_that_end_under_the_counter_top_find_what_rays_to_the_ground_find(suite, index):
+    # The env ends its landing rays 5 cm under the lowest fixed top (a third of the cost): every place over the
+    # whole image must land, or fail, as with rays cast to the ground, at the same pose (Bullet interpolates the
+    # hit along the ray, so a resting height may differ in its last bit).
+    with KitchenEnv(make_instance(suite, index, 0), image_size=64) as env:
+        plan = ExpertPlanner().plan(env)
+        first_place = next(i for i, a in enumerate(plan) if a.op == "place")
+        _replay(env, plan[:first_place])
+        place = plan[first_place]
+        short = env._ray_floor
+
+        def outcomes(floor: float) -> list:
+            env._ray_floor = floor
+            out = []
+            for u in range(20, 1000, 40):
+                for v in range(20, 1000, 40):
+                    with env.snapshot():
+                        result = env.step(Action(op="place", object=place.object, target=place.target, point=(u, v)))
+                        out.append((result.ok, result.reason, env.save_state()))
+            return out
+
+        assert short > 0.5  # it is the counter's top, not the ground
+        cheap, full = outcomes(short), outcomes(-1.0)
+        assert [o[:2] for o in cheap] == [o[:2] for o in full]
+        assert sum(o[0] for o in cheap) >= 5  # the grid met the target, not only misses
+        for (_, _, a), (_, _, b) in zip(cheap, full):
+            assert a.hands == b.hands and a.parents == b.parents
+            assert all(a.poses[n] == pytest.approx(b.poses[n], abs=1e-12) for n in a.poses)

@@ -383,6 +383,11 @@ def test_convex_hull():
     assert g.convex_hull(np.array([[0, 0], [1, 1], [2, 2]])).tolist() == [[0, 0], [2, 2]]
     assert g.convex_hull(np.array([[3, 4]])).tolist() == [[3, 4]]
     assert g.convex_hull(np.array([[1, 0], [0, 0]])).tolist() == [[0, 0], [1, 0]]
+    # repeated points count once, and points sharing an x are ordered by y
+    assert g.convex_hull(np.array([[1, 1], [1, 1]])).tolist() == [[1, 1]]
+    assert g.convex_hull(np.array([[0, 1], [0, 0], [0, 1]])).tolist() == [[0, 0], [0, 1]]
+    assert g.convex_hull(np.array([[0, 2], [1, 0], [0, 0], [0, 1], [1, 0]])).tolist() == [[0, 0], [1, 0], [0, 2]]
+    assert g.convex_hull(np.zeros((0, 2))).shape == (0, 2)
 
 
 def test_support_margin_inside_outside_and_degenerate():
@@ -417,6 +422,9 @@ def test_support_margin_is_the_signed_distance_to_the_hull(points, query):
     assert abs(abs(margin) - distance) <= 0.02
     # the hull contains every input point (within rounding)
     assert all(g.support_margin(pts, tuple(q), 0.0) >= -1e-9 for q in pts)
+    # the env's one-hull call gives both figures exactly as the two calls do
+    assert g.support_margin_and_depth(pts, query, 0.01) == (g.support_margin(pts, query, 0.01),
+                                                           g.support_depth(pts, 0.01))
 
 
 @settings(max_examples=60, deadline=None)

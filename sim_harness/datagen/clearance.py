@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Optional
 
 from apivot_client.models import Action
@@ -37,6 +38,7 @@ class ClearanceSearch:
     enough: float = 36.0  # room (units) on every side that makes a spot comfortable
     tries: int = 8  # comfortable spots checked for feasibility of the rest before settling for the widest margin
 
+    @cached_property
     def grid(self) -> list[Point]:
         """Offsets of the search grid, nearest first."""
         n = int(self.radius // self.step)
@@ -44,11 +46,14 @@ class ClearanceSearch:
         cells = [c for c in cells if math.hypot(*c) <= self.radius]
         return sorted(cells, key=lambda c: (math.hypot(*c), c))
 
-    def neighbourhood(self) -> list[Point]:
-        """Offsets of the grid points within ``enough`` of a spot (the spot itself excluded)."""
+    @cached_property
+    def neighbourhood(self) -> list[tuple[float, Point]]:
+        """(distance, offset) of the grid points within ``enough`` of a spot (the spot itself excluded), nearest
+        first: the first failing one gives a spot's margin, so the farther ones need no simulated place."""
         n = int(math.ceil(self.enough / self.step))
-        return [(i * self.step, j * self.step) for i in range(-n, n + 1) for j in range(-n, n + 1)
-                if 0 < math.hypot(i * self.step, j * self.step) <= self.enough]
+        cells = [(math.hypot(i * self.step, j * self.step), (i * self.step, j * self.step))
+                 for i in range(-n, n + 1) for j in range(-n, n + 1)]
+        return sorted(c for c in cells if 0 < c[0] <= self.enough)
 
 
 class _Landing:
@@ -75,8 +80,10 @@ class _Landing:
 
     def margin(self, point: Point, search: ClearanceSearch) -> float:
         """Distance to the nearest failing grid point within ``enough`` (``enough`` when there is none)."""
-        failing = [math.hypot(*d) for d in search.neighbourhood() if not self.ok((point[0] + d[0], point[1] + d[1]))]
-        return min(failing, default=search.enough)
+        for distance, (du, dv) in search.neighbourhood:
+            if not self.ok((point[0] + du, point[1] + dv)):
+                return distance
+        return search.enough
 
 
 def comfortable_spot(env, action: Action, search: ClearanceSearch, feasible) -> Optional[Point]:
@@ -88,7 +95,7 @@ def comfortable_spot(env, action: Action, search: ClearanceSearch, feasible) -> 
     anchor_u, anchor_v = env.label_point(action.target)
     tried = 0
     best: Optional[tuple[float, Point]] = None  # (margin, point) of the widest spot not yet rejected
-    for du, dv in search.grid():
+    for du, dv in search.grid:
         point = (float(round(anchor_u + du)), float(round(anchor_v + dv)))
         if not landing.ok(point):
             continue
