@@ -124,3 +124,38 @@ def test_landing_rays_that_end_under_the_counter_top_find_what_rays_to_the_groun
         for (_, _, a), (_, _, b) in zip(cheap, full):
             assert a.hands == b.hands and a.parents == b.parents
             assert all(a.poses[n] == pytest.approx(b.poses[n], abs=1e-12) for n in a.poses)
+
+
+def test_the_spot_is_the_nearest_comfortable_one_and_at_most_tries_are_checked_for_the_rest():
+    from sim_harness.datagen.clearance import _Landing, comfortable_spot
+
+    with KitchenEnv(make_instance("containment/train", 2, 0), image_size=64) as env:
+        plan = widened_plan(env, ExpertPlanner())
+        second_place = [i for i, a in enumerate(plan) if a.op == "place"][1]  # into a target that holds the first
+        _replay(env, plan[:second_place])
+        action = plan[second_place]
+        landing = _Landing(env, action)
+        u, v = env.label_point(action.target)
+
+        def comfortable(point) -> bool:
+            return landing.ok(point) and landing.margin(point, SEARCH) >= SEARCH.enough
+
+        def distance(point) -> float:
+            return math.hypot(point[0] - u, point[1] - v)
+
+        spot = comfortable_spot(env, action, SEARCH, lambda point: True)
+        assert comfortable(spot)
+        nearer = [(float(round(u + du)), float(round(v + dv))) for du, dv in SEARCH.grid
+                  if math.hypot(du, dv) < distance(spot) - 1]
+        assert nearer and not any(comfortable(point) for point in nearer)
+
+        asked = []
+        fourth = comfortable_spot(env, action, SEARCH, lambda point: asked.append(point) or len(asked) > 3)
+        assert fourth == asked[3] and len(asked) == 4 and all(comfortable(point) for point in asked)
+        assert [distance(point) for point in asked] == sorted(distance(point) for point in asked)
+
+        asked.clear()
+        assert comfortable_spot(env, action, SEARCH, lambda point: asked.append(point) or False) is None
+        # the first `tries` comfortable spots, then the widest of the rest, which is not comfortable
+        assert len(asked) == SEARCH.tries + 1 and all(comfortable(point) for point in asked[:-1])
+        assert landing.ok(asked[-1]) and not comfortable(asked[-1])

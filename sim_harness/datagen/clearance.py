@@ -72,9 +72,7 @@ class _Landing:
             return (self.env.container_of(self.action.object), self.env.parent(self.action.object))
 
     def ok(self, point: Point) -> bool:
-        if not (0 <= point[0] <= 1000 and 0 <= point[1] <= 1000):
-            return False
-        if point not in self._cache:
+        if point not in self._cache:  # (a point outside the image fails in env.step at no cost)
             self._cache[point] = self.wanted is not None and self._outcome(point) == self.wanted
         return self._cache[point]
 
