@@ -61,29 +61,31 @@ def visual_thoughts_per_step(trace: str) -> list[int]:
     return [len(_VT_SPAN_RE.findall(chunk)) for chunk in _STEP_RE.split(reasoning)[1:]]
 
 
-@pytest.fixture(scope="module")
-def overfit_checkpoint(tiny_checkpoint, tmp_path_factory):
-    """The tiny checkpoint trained until its greedy output is REFERENCE (CE on the trace, pads and ends masked)."""
-    root = tmp_path_factory.mktemp("overfit") / "tiny-overfit"
+def memorise(tiny_checkpoint, root, constraint_sets=(CONSTRAINTS,)):
+    """A copy of the tiny checkpoint trained until its greedy output is REFERENCE for the request with each of the
+    constraint sets (CE on the trace, pads and ends masked)."""
     shutil.copytree(tiny_checkpoint, root)
     bundle = load_planner_model(root)
     decoder = Decoder(bundle)
     tokenizer, vt = bundle.tokenizer, bundle.visual_thought_ids
-    batch = decoder.encode_prompt(scene_image(), build_prompt("apivot", goal=GOAL, objects=OBJECTS,
-                                                              constraints=CONSTRAINTS))
     target = tokenizer(REFERENCE, add_special_tokens=False)["input_ids"] + [tokenizer.convert_tokens_to_ids("<|im_end|>")]
-    prompt_len = batch["input_ids"].shape[1]
-    input_ids = torch.cat([batch["input_ids"], torch.tensor([target])], dim=1)
-    mm_types = torch.cat([batch["mm_token_type_ids"], torch.zeros(1, len(target), dtype=torch.long)], dim=1)
-    labels = input_ids.clone()
-    labels[:, :prompt_len] = -100
-    labels[(labels == vt.pad) | (labels == vt.end)] = -100  # the runtime feeds these; only vt_start is learned
+    examples = []
+    for constraints in constraint_sets:
+        batch = decoder.encode_prompt(scene_image(), build_prompt("apivot", goal=GOAL, objects=OBJECTS,
+                                                                  constraints=constraints))
+        prompt_len = batch["input_ids"].shape[1]
+        input_ids = torch.cat([batch["input_ids"], torch.tensor([target])], dim=1)
+        mm_types = torch.cat([batch["mm_token_type_ids"], torch.zeros(1, len(target), dtype=torch.long)], dim=1)
+        labels = input_ids.clone()
+        labels[:, :prompt_len] = -100
+        labels[(labels == vt.pad) | (labels == vt.end)] = -100  # the runtime feeds these; only vt_start is learned
+        examples.append(dict(input_ids=input_ids, pixel_values=batch["pixel_values"],
+                             image_grid_thw=batch["image_grid_thw"], mm_token_type_ids=mm_types, labels=labels))
     model = bundle.model.train()
     torch.manual_seed(0)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.0)
-    for _ in range(200):
-        loss = model(input_ids=input_ids, pixel_values=batch["pixel_values"], image_grid_thw=batch["image_grid_thw"],
-                     mm_token_type_ids=mm_types, labels=labels).loss
+    for _ in range(200 * len(examples)):
+        loss = sum(model(**example).loss for example in examples) / len(examples)
         if loss.item() < 2e-3:
             break
         optimizer.zero_grad()
@@ -95,6 +97,12 @@ def overfit_checkpoint(tiny_checkpoint, tmp_path_factory):
     manifest.name, manifest.notes = "tiny-overfit", "overfit to one reference trace by tests/test_runtime.py"
     manifest.save(root)
     return root
+
+
+@pytest.fixture(scope="module")
+def overfit_checkpoint(tiny_checkpoint, tmp_path_factory):
+    """The tiny checkpoint trained until its greedy output is REFERENCE."""
+    return memorise(tiny_checkpoint, tmp_path_factory.mktemp("overfit") / "tiny-overfit")
 
 
 @pytest.fixture(scope="module")
@@ -400,10 +408,13 @@ def test_the_runtime_writes_a_restated_point_from_the_request(overfit_checkpoint
     assert "[640, 210]" not in other.trace
 
 
-def test_the_runtime_restates_a_targets_occupants_from_the_requests_facts(overfit_checkpoint, tmp_path):
-    restated = restated_copy(overfit_checkpoint, tmp_path, occupants=True)
+def test_the_runtime_restates_a_targets_occupants_from_the_requests_facts(tiny_checkpoint, tmp_path):
+    # Memorised for both fact sets, so the model starts the restatement in each and the runtime's part is tested
+    # (a model memorised for one prompt only may or may not start it for the other, by the machine's float kernels).
+    facts = [*CONSTRAINTS, "bowl_1 is inside minifridge_1"]
+    both = memorise(tiny_checkpoint, tmp_path / "overfit-both", (CONSTRAINTS, facts))
+    restated = restated_copy(both, tmp_path, occupants=True)
     empty = restated.plan(request(), scene_image())
     assert "Target minifridge_1: [700, 300], holding nothing" in empty.trace
-    facts = [*CONSTRAINTS, "bowl_1 is inside minifridge_1"]
     held = restated.plan(request().model_copy(update={"constraints": facts}), scene_image())
     assert "Target minifridge_1: [700, 300], holding bowl_1: [120, 640]" in held.trace
