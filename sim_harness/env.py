@@ -358,17 +358,19 @@ class KitchenEnv:
         @contextlib.contextmanager
         def cm():
             saved = {n: env._poses[n] for n in names}
-            for n in names:
+
+            def put(n: str, dz: float) -> None:  # pybullet only: the env's poses (and cached AABBs) stay as they are
                 x, y, z, yaw = saved[n]
-                p.resetBasePositionAndOrientation(env._bodies[n], (x, y, z + PARKED_Z), _quat(yaw),
+                p.resetBasePositionAndOrientation(env._bodies[n], (x, y, z + dz), _quat(yaw),
                                                   physicsClientId=env._client)
+
+            for n in names:
+                put(n, PARKED_Z)
             try:
                 yield
-            finally:  # back where the env's poses (and their cached AABBs) already say they are
+            finally:
                 for n in names:
-                    x, y, z, yaw = saved[n]
-                    p.resetBasePositionAndOrientation(env._bodies[n], (x, y, z), _quat(yaw),
-                                                      physicsClientId=env._client)
+                    put(n, 0.0)
 
         return cm()
 

@@ -436,7 +436,10 @@ def support_margin(contacts: np.ndarray, point: tuple[float, float], radius: flo
 
 def support_depth(contacts: np.ndarray, radius: float) -> float:
     """How deep inside its own support region the region's centroid lies (a measure of the region's size)."""
-    hull = convex_hull(contacts)
+    return _hull_depth(convex_hull(contacts), radius)
+
+
+def _hull_depth(hull: np.ndarray, radius: float) -> float:
     return _hull_margin(hull, hull.mean(axis=0), radius)
 
 
@@ -444,4 +447,4 @@ def support_margin_and_depth(contacts: np.ndarray, point: tuple[float, float], r
     """``support_margin`` and ``support_depth`` of the same contacts, their hull computed once (every simulated
     place asks for both)."""
     hull = convex_hull(contacts)
-    return _hull_margin(hull, np.asarray(point, dtype=float), radius), _hull_margin(hull, hull.mean(axis=0), radius)
+    return _hull_margin(hull, np.asarray(point, dtype=float), radius), _hull_depth(hull, radius)
