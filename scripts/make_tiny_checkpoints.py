@@ -4,8 +4,10 @@
 
 Data flows one way, each step through the project's own CLI or API:
   1. the reference-trace datasets the config lists (python -m sim_harness datagen; the shipped recipe's are
-     containment/train and sorting/train), with the variants it lists (VARIANT_OPTIONS)
-  2. a tokenizer trained on every prompt (both templates) and trace of them, and a random tiny Qwen3-VL base
+     containment/train and sorting/train, and the first half of each, which the base learns from), with the
+     variants it lists (VARIANT_OPTIONS)
+  2. a tokenizer trained on every prompt (both templates) and trace of the datasets its section names, and a
+     random tiny Qwen3-VL base
   3. the base's pretraining on perception answers: where objects are, what holds what, where things fit
   4. apivot-tiny (the three-stage curriculum) and text-tiny (text-only SFT), both from that base, side by side
   5. the shipped folders: checkpoints/tiny-base (the base, servable as the no-adapter text-prompt baseline),
@@ -54,8 +56,33 @@ class Timings:
         self.path.write_text(json.dumps(self.data, indent=2) + "\n")
 
 
-def _complete_dataset(folder: Path) -> bool:
-    return (folder / "stats.json").is_file()  # written last by datagen
+RECIPE_MARK = ".made_by"  # what wrote a dataset folder: its datagen command, then its source's mark; written last
+
+
+def _mark(command: list[str], upstream: Path | None) -> str:
+    return " ".join(command) + ("\n" + (upstream / RECIPE_MARK).read_text() if upstream else "")
+
+
+def _complete_dataset(folder: Path, mark: str) -> bool:
+    """Finished (datagen writes stats.json last) by this very command from this very source: a folder from a recipe
+    with other sizes is made again (datagen resumes a source's finished demonstrations, so a larger n only
+    simulates the new scenes), and so is everything derived from it."""
+    made_by = folder / RECIPE_MARK
+    return (folder / "stats.json").is_file() and made_by.is_file() and made_by.read_text() == mark
+
+
+def _datagen(timings: Timings, name: str, folder: Path, command: list[str], *, upstream: Path | None = None,
+             workers: str | None = None) -> None:
+    """One datagen step, skipped when complete; the worker count changes nothing written, so it is not marked."""
+    mark = _mark(command, upstream)
+    extra = ["--workers", workers, "--no-progress"] if workers else []
+
+    def make() -> None:
+        (folder / RECIPE_MARK).unlink(missing_ok=True)
+        _run("-m", "sim_harness", "datagen", *command, *extra)
+        (folder / RECIPE_MARK).write_text(mark)
+
+    timings.step(name, _complete_dataset(folder, mark), make)
 
 
 def _complete_checkpoint(folder: Path) -> bool:
@@ -171,34 +198,40 @@ def run_folders(configs: dict[str, str]) -> dict[str, Path]:
     return {key: ROOT / tomllib.loads((ROOT / config).read_text())["out"] for key, config in configs.items()}
 
 
-def _datasets(cfg: dict, data: Path, timings: Timings) -> list[Path]:
-    """Every dataset and variant of the recipe; returns the folders whose prompts and traces the tokenizer reads."""
-    folders = []
+def _datasets(cfg: dict, data: Path, timings: Timings) -> dict[str, list[Path]]:
+    """Every dataset and variant of the recipe; returns, by dataset, the folders whose prompts and traces a
+    tokenizer would read (the source and its variants but the restated)."""
+    folders = {}
     for ds in cfg["datasets"]:
         src = data / ds["name"]
-        seed, workers = str(ds.get("seed", cfg["seed"])), str(cfg["workers"])
-        timings.step(f"datagen {ds['name']}", _complete_dataset(src), lambda src=src, ds=ds, seed=seed, workers=workers: _run(
-            "-m", "sim_harness", "datagen", "--suite", ds["suite"], "--n", str(ds["n"]), "--seed", seed,
-            "--workers", workers, "--out", str(src), "--no-progress"))
-        if "adaptive_threshold" in ds:  # the source's own adaptive variant, rewritten with the recipe's threshold
-            marker = src / ".adaptive_threshold"
-            wanted = str(ds["adaptive_threshold"])
-            done = marker.is_file() and marker.read_text() == wanted and _complete_dataset(src)
-            timings.step(f"variant {ds['name']} (adaptive)", done, lambda src=src, wanted=wanted, marker=marker: (
-                _run("-m", "sim_harness", "datagen", "variant", "--src", str(src), "--modality", "adaptive",
-                     "--threshold", wanted, "--out", str(src)), marker.write_text(wanted)))
-        folders.append(src)
+        if "first_of" in ds:  # the first n examples of another dataset, relabelled over those alone
+            _datagen(timings, f"variant {ds['name']}", src, [
+                "variant", "--src", str(data / ds["first_of"]), "--modality", "adaptive", "--n", str(ds["n"]),
+                "--out", str(src)], upstream=data / ds["first_of"])
+        else:
+            _datagen(timings, f"datagen {ds['name']}", src, [
+                "--suite", ds["suite"], "--n", str(ds["n"]), "--seed", str(ds.get("seed", cfg["seed"])),
+                "--out", str(src)], workers=str(cfg["workers"]))
+        folders[ds["name"]] = [src]
         for variant in ds.get("variants", []):
             out = variant_folder(data, ds["name"], variant)
             if variant not in VARIANT_OPTIONS:
                 raise SystemExit(f"{ds['name']}: unknown variant {variant!r}; known: {', '.join(VARIANT_OPTIONS)}")
             command, *options = VARIANT_OPTIONS[variant]
-            args = [command, "--src", str(src), *options, "--out", str(out)]
-            timings.step(f"variant {out.name}", _complete_dataset(out), lambda args=args: _run(
-                "-m", "sim_harness", "datagen", *args))
+            _datagen(timings, f"variant {out.name}", out, [command, "--src", str(src), *options, "--out", str(out)],
+                     upstream=src)
             if variant not in RESTATED:
-                folders.append(out)
+                folders[ds["name"]].append(out)
     return folders
+
+
+def tokenizer_folders(cfg: dict, folders: dict[str, list[Path]]) -> list[Path]:
+    """The folders of the datasets the [tokenizer] section names, in its order."""
+    names = cfg["tokenizer"]["datasets"]
+    unknown = [name for name in names if name not in folders]
+    if unknown:
+        raise SystemExit(f"[tokenizer] datasets: {', '.join(unknown)} not among the [[datasets]]")
+    return [folder for name in names for folder in folders[name]]
 
 
 def _train(waves: list[list[str]], configs: dict[str, str], timings: Timings) -> dict[str, Path]:
@@ -234,7 +267,7 @@ def main() -> None:
     timings = Timings(work / "timings.json")
     started = time.perf_counter()
 
-    corpus = _datasets(cfg, data, timings)
+    corpus = tokenizer_folders(cfg, _datasets(cfg, data, timings))
     random_base = work / "random"
     timings.step("tokenizer + random base", _complete_checkpoint(random_base), lambda: build_random_base(
         random_base, ROOT / cfg["tokenizer"]["model"], cfg["tokenizer"]["vocab_size"], cfg["seed"], corpus))

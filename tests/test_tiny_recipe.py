@@ -74,3 +74,55 @@ def test_text_tiny_and_apivot_tiny_get_the_same_passes_and_adapter(configs):
     assert passes(apivot) == passes(text)
     assert apivot.lora == text.lora and apivot.optim.lr == text.optim.lr
     assert apivot.prompt_template == text.prompt_template
+
+
+def test_the_tokenizer_reads_the_datasets_its_section_names_and_a_prefix_follows_its_source(script, pipeline):
+    names = [ds["name"] for ds in pipeline["datasets"]]
+    for i, ds in enumerate(pipeline["datasets"]):
+        if "first_of" in ds:
+            source = pipeline["datasets"][names.index(ds["first_of"])]
+            assert names.index(ds["first_of"]) < i and ds["n"] <= source["n"], ds
+    assert set(pipeline["tokenizer"]["datasets"]) <= set(names)
+    folders = {"a": [Path("a"), Path("a-text")], "b": [Path("b")]}
+    assert script.tokenizer_folders({"tokenizer": {"datasets": ["b", "a"]}}, folders) == [
+        Path("b"), Path("a"), Path("a-text")]
+    with pytest.raises(SystemExit, match="c not among"):
+        script.tokenizer_folders({"tokenizer": {"datasets": ["a", "c"]}}, folders)
+
+
+def test_datasets_are_made_once_and_again_when_the_recipe_asks_for_other_sizes(script, tmp_path):
+    """The recipe's dataset step on a pipeline of 9 examples and their first 2: every folder is written, a second
+    run skips them all, and a recipe with more examples makes the source again (resumed) and what derives from it;
+    the prefix's perception describes only the scenes its examples come from."""
+    import json
+
+    def pipeline(n: int) -> dict:
+        return {"seed": 0, "workers": 1, "datasets": [
+            {"name": "c", "suite": "containment/train", "n": n, "variants": ["restate"]},
+            {"name": "c-base", "first_of": "c", "n": 2, "variants": ["text", "perception"]}]}
+
+    timings = script.Timings(tmp_path / "timings.json")
+    folders = script._datasets(pipeline(9), tmp_path, timings)
+    assert folders == {"c": [tmp_path / "c"], "c-base": [tmp_path / "c-base", tmp_path / "c-base-text",
+                                                          tmp_path / "c-base-perception"]}
+    made = dict(timings.data)
+    assert set(made) == {"datagen c", "variant c-restate", "variant c-base", "variant c-base-text",
+                         "variant c-base-perception"}
+    stats = lambda name: json.loads((tmp_path / name / "stats.json").read_text())  # noqa: E731
+    assert stats("c")["n_examples"] == 9 and stats("c-restate")["n_examples"] == 9
+    assert stats("c-base")["n_examples"] == stats("c-base-text")["n_examples"] == 2
+    demos = [json.loads(line) for line in (tmp_path / "c" / "demonstrations.jsonl").read_text().splitlines()]
+    assert len(demos) >= 2 and stats("c-base-perception")["n_demonstrations"] < len(demos)
+    first = {json.loads(line)["image"].split("/")[1] for line in
+             (tmp_path / "c-base-perception" / "examples.jsonl").read_text().splitlines()}
+    assert first == {"i00000"}, "the first two examples are of the first scene"
+
+    (tmp_path / "c-base-text" / script.RECIPE_MARK).unlink()  # interrupted between its stats and its mark
+    again = script.Timings(tmp_path / "again.json")
+    script._datasets(pipeline(9), tmp_path, again)
+    assert set(again.data) == {"variant c-base-text"}, "nothing else made twice"
+
+    more = script.Timings(tmp_path / "more.json")
+    script._datasets(pipeline(12), tmp_path, more)
+    assert set(more.data) == set(made), "the source and all that derives from it"
+    assert stats("c")["n_examples"] == stats("c-restate")["n_examples"] == 12 and stats("c-base")["n_examples"] == 2

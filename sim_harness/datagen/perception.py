@@ -36,7 +36,7 @@ from apivot_client.models import SceneObject
 from planner.grammar import parse_action_line
 
 from .dataset import DEMONSTRATIONS, EXAMPLES, IMAGES, STATS, DatasetError, _link, make_folder, read_demonstrations
-from .dataset import read_settings, write_atomic
+from .dataset import pieces_of, read_settings, write_atomic
 from .records import DemonstrationRecord, StateRecord
 
 QUESTION = (
@@ -113,6 +113,15 @@ def perception_examples(demo: DemonstrationRecord, order: Order = "scene") -> li
     return out
 
 
+def used_demonstrations(src: Path, n: int) -> list[DemonstrationRecord]:
+    """The demonstrations the folder's first n examples come from: all of a generated folder's, and only the
+    first scenes of a variant written with fewer examples (``variant --n``), whose demonstrations file is its
+    source's."""
+    demos = [d for d in read_demonstrations(src) if isinstance(d, DemonstrationRecord)]
+    used = {piece.demo.index for piece in pieces_of(demos, n)}
+    return [d for d in demos if d.index in used]
+
+
 def write_perception(src: Path, out: Path, *, n: Optional[int] = None, order: Order = "scene") -> dict:
     """The perception examples of ``src``'s demonstrations (the first ``n``, points in ``order``) into ``out``
     (linking its images)."""
@@ -120,7 +129,7 @@ def write_perception(src: Path, out: Path, *, n: Optional[int] = None, order: Or
         raise DatasetError(f"order must be one of {', '.join(ORDERS)}, not {order!r}")
     src, out = Path(src), Path(out)
     settings = read_settings(src)
-    demos = [d for d in read_demonstrations(src) if isinstance(d, DemonstrationRecord)]
+    demos = used_demonstrations(src, settings["n"])
     examples = [e for d in demos for e in perception_examples(d, order)]
     if n is not None:
         if n > len(examples):
