@@ -90,6 +90,7 @@ def test_the_tokenizer_reads_the_datasets_its_section_names_and_a_prefix_follows
         script.tokenizer_folders({"tokenizer": {"datasets": ["a", "c"]}}, folders)
 
 
+@pytest.mark.slow  # a dozen datagen processes, about 30 s
 def test_datasets_are_made_once_and_again_when_the_recipe_asks_for_other_sizes(script, tmp_path):
     """The recipe's dataset step on a pipeline of 9 examples and their first 2: every folder is written, a second
     run skips them all, and a recipe with more examples makes the source again (resumed) and what derives from it;
