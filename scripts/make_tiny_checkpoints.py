@@ -205,6 +205,8 @@ def _datasets(cfg: dict, data: Path, timings: Timings) -> dict[str, list[Path]]:
     for ds in cfg["datasets"]:
         src = data / ds["name"]
         if "first_of" in ds:  # the first n examples of another dataset, relabelled over those alone
+            if ds["first_of"] not in folders:  # its record is read into this one's, so it must be made first
+                raise SystemExit(f"{ds['name']}: first_of {ds['first_of']!r} is not a dataset listed before it")
             _datagen(timings, f"variant {ds['name']}", src, [
                 "variant", "--src", str(data / ds["first_of"]), "--modality", "adaptive", "--n", str(ds["n"]),
                 "--out", str(src)], upstream=data / ds["first_of"])

@@ -88,6 +88,9 @@ def test_the_tokenizer_reads_the_datasets_its_section_names_and_a_prefix_follows
         Path("b"), Path("a"), Path("a-text")]
     with pytest.raises(SystemExit, match="c not among"):
         script.tokenizer_folders({"tokenizer": {"datasets": ["a", "c"]}}, folders)
+    later = {"seed": 0, "workers": 1, "datasets": [{"name": "b", "first_of": "a", "n": 2}, {"name": "a", "n": 4}]}
+    with pytest.raises(SystemExit, match="first_of 'a' is not a dataset listed before it"):
+        script._datasets(later, Path("unused"), script.Timings(Path("unused") / "timings.json"))
 
 
 @pytest.mark.slow  # a dozen datagen processes, about 30 s
