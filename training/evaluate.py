@@ -144,7 +144,8 @@ class ExampleWorlds:
         key = (example.root, record.index)
         if key != self._key or self._t > record.t:
             self.close()
-            self._env = KitchenEnv(make_instance(record.suite, record.index, record.seed), image_size=64)
+            instance = record.index if record.instance is None else record.instance
+            self._env = KitchenEnv(make_instance(record.suite, instance, record.seed), image_size=64)
             self._key, self._t = key, 0
         plan = self.plans[key]
         while self._t < record.t:

@@ -3,6 +3,7 @@
     python -m sim_harness datagen --suite containment/train --n 2000 --seed 0 --workers 2 --out data/contain
     python -m sim_harness datagen variant --src data/contain --modality adaptive --share 0.5 --out data/contain-50
     python -m sim_harness datagen perception --src data/contain --out data/contain-perception
+    python -m sim_harness datagen relabel --run runs/eval/contain --out data/contain-relabelled
 """
 
 from __future__ import annotations
@@ -146,3 +147,22 @@ def perception(
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(json.dumps(stats))
+
+
+@app.command()
+def relabel(
+    run: Annotated[Path, typer.Option(help="An evaluation run folder (python -m sim_harness eval --out).")],
+    out: Annotated[Path, typer.Option(help="Dataset folder to write (resumed when it exists).")],
+    workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
+    image_size: Annotated[int, typer.Option(help="Square image side in pixels (the source dataset's).")] = 448,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Every state the run's planner reached, labelled by the expert from there (DAgger), as a dataset folder with
+    its adaptive variant; write other variants of it with the `variant` command."""
+    from .relabel import relabel as relabel_run
+
+    try:
+        stats = relabel_run(run, out, workers=workers, image_size=image_size, progress=progress)
+    except (DatasetError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(_summary(stats))

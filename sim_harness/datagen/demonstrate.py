@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import math
+from functools import partial
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -93,11 +94,12 @@ def simulate(instance, *, image_size: int, mid_episode: bool, out: Path, widen: 
             plan = [canonical(a) for a in raw]
         except Exception as exc:  # the expert failing on one instance is counted, not fatal to the whole run
             return _skipped(instance, f"expert: {exc!r}"[:500])
-        return _replay(env, instance, plan, mid_episode=mid_episode, out=out)
+        return replay(env, instance, plan, starts=list(range(len(plan))) if mid_episode else [0], out=out)
 
 
-def _skipped(instance, reason: str) -> SkippedRecord:
-    return SkippedRecord(index=instance.index, suite=instance.suite, seed=instance.seed, reason=reason)
+def _skipped(instance, reason: str, index: Optional[int] = None) -> SkippedRecord:
+    return SkippedRecord(index=instance.index if index is None else index, suite=instance.suite, seed=instance.seed,
+                         reason=reason)
 
 
 def _free_area(env, region: str) -> float:
@@ -106,17 +108,21 @@ def _free_area(env, region: str) -> float:
     return free_area(env.region(region), [env.footprint(n) for n in env.occupants(region)])
 
 
-def _replay(env, instance, plan: list[Action], *, mid_episode: bool, out: Path) -> DemonstrationLine:
+def replay(env, instance, plan: list[Action], *, starts: list[int], out: Path,
+            index: Optional[int] = None) -> DemonstrationLine:
+    """Replay ``plan`` from the instance's start, recording the example ``starts`` and every state after them that
+    ends a subgoal. ``index``: the record's number when it is not the instance's (a relabelled state)."""
+    skip = partial(_skipped, instance, index=index)
     if not plan:
-        return _skipped(instance, "empty: the expert returned no actions")
+        return skip("empty: the expert returned no actions")
     try:
         groups = pair_subgoal_actions(plan)
     except ValueError as exc:
-        return _skipped(instance, f"unpaired: {exc}")
+        return skip(f"unpaired: {exc}")
     goal: Goal = env.goal
-    starts = list(range(len(plan))) if mid_episode else [0]
-    to_render = set(starts) | {g[-1] + 1 for g in groups}
-    camera = _Recorder(env, out, out / IMAGES / f"i{instance.index:05d}")
+    record_index = instance.index if index is None else index
+    to_render = set(starts) | {g[-1] + 1 for g in groups if g[-1] + 1 > min(starts)}
+    camera = _Recorder(env, out, out / IMAGES / f"i{record_index:05d}")
     # (action index, object, target) of every goal placement: the future that earlier placements must leave room for.
     goal_placements = [(i, a.object, a.target) for i, a in enumerate(plan) if a.op == "place" and a.target in goal_targets(goal, a.object)]
     sources: dict[str, Optional[str]] = {}
@@ -133,7 +139,7 @@ def _replay(env, instance, plan: list[Action], *, mid_episode: bool, out: Path) 
         free_before = _free_area(env, action.target) if action.op == "place" else 0.0
         result = env.step(action)
         if not result.ok:
-            return _skipped(instance, f"replay: action {i + 1} {format_action(action)} failed: {result.reason}")
+            return skip(f"replay: action {i + 1} {format_action(action)} failed: {result.reason}")
         if action.op == "place":
             source = sources.get(action.object)
             later = [(o, tg) for j, o, tg in goal_placements if j > i]
@@ -153,13 +159,14 @@ def _replay(env, instance, plan: list[Action], *, mid_episode: bool, out: Path) 
         if i + 1 in to_render:
             camera.record(i + 1)
     if not env.success():
-        return _skipped(instance, "replay: the expert's plan ran without failing but does not reach the goal")
+        return skip("replay: the expert's plan ran without failing but does not reach the goal")
 
     usable = [t for t in starts if _observed(camera.states[t], plan[t:])]
     return DemonstrationRecord(
-        index=instance.index,
+        index=record_index,
         suite=instance.suite,
         seed=instance.seed,
+        instance=None if index is None else instance.index,
         family=goal.family,
         goal=goal.sentence(),
         n_arms=env.n_arms,

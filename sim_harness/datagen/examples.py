@@ -94,6 +94,7 @@ def build_example(
         suite=demo.suite,
         seed=demo.seed,
         index=demo.index,
+        instance=demo.instance,
         t=t,
         family=demo.family,
         goal=demo.goal,

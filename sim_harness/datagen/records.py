@@ -33,9 +33,12 @@ class StateRecord(_Record):
 
 class DemonstrationRecord(_Record):
     status: Literal["ok"] = "ok"
-    index: int  # instance index in the suite
+    index: int  # instance index in the suite (a relabelled record: its number in the folder, see ``instance``)
     suite: str
     seed: int
+    # The suite instance the plan starts from, when it is not ``index``: a state a planner reached in the closed loop,
+    # relabelled by the expert (``datagen relabel``), whose plan is the planner's executed actions then the expert's.
+    instance: Optional[int] = None
     family: str
     goal: str
     n_arms: int
@@ -80,7 +83,8 @@ class ExampleRecord(_Record):
     id: str
     suite: str
     seed: int
-    index: int  # the instance
+    index: int  # the demonstration (the instance, unless ``instance`` says otherwise)
+    instance: Optional[int] = None  # the demonstration's ``instance``
     t: int  # actions of the demonstration already executed at the example's start
     family: str
     goal: str
@@ -123,7 +127,7 @@ def example_features():
         "metrics": metrics,
     }
     return Features({
-        "id": text, "suite": text, "seed": integer, "index": integer, "t": integer, "family": text, "goal": text,
+        "id": text, "suite": text, "seed": integer, "index": integer, "instance": integer, "t": integer, "family": text, "goal": text,
         "objects": List({"name": text, "point": List(real)}), "constraints": List(text), "n_arms": integer,
         "image": text, "style": text, "k": integer, "trace": text, "plan": List(text), "steps": List(step),
         "occupancy_ratio": real, "n_prerequisites": integer, "sorting_regime": text,
