@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import torch
 
 from training.binding import first_name_position, goal_names, held_object, movable_names, rank_names
@@ -46,6 +47,7 @@ def test_names_rank_by_the_log_probability_of_their_token():
     assert rank_names(log_probs, {"a": 0, "c": 2}) == ["c", "a"]
 
 
+@pytest.mark.slow  # about 15-20 s on 2 cores: a process that loads a checkpoint; make test stays under 10 min
 def test_the_command_prints_one_report_over_the_examples_with_an_object_held(training_data, tmp_path):
     from training.binding import held_object as held
     from training.evaluate import load_dataset_examples

@@ -32,6 +32,7 @@ def test_key_constraint_sentences(text, expected):
     assert constraint_type(text) == expected
 
 
+@pytest.mark.slow  # about 20 s on 2 cores (a small dataset generated); make test stays under 10 min
 def test_every_expanded_reference_step_reads_back_as_its_annotated_type(tmp_path):
     # The datasets' deterministic expander writes the traces a planner learns to write; whatever phrasing it
     # draws, the evaluator must read the step's annotated constraint type back from the words alone.

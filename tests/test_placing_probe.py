@@ -111,6 +111,7 @@ def test_the_positions_are_those_of_the_reference_digits_in_the_encoded_example(
                           if first_place(e.record.trace, e.record.trace.find("Answer:")) is not None)
 
 
+@pytest.mark.slow  # about 15-20 s on 2 cores: a process that loads a checkpoint; make test stays under 10 min
 def test_the_command_reports_the_model_against_copying_the_listed_point(training_data, tmp_path):
     places = _first_places(training_data["text"])
     result = run_cli("training", "placing", "--checkpoint", str(SHIPPED_TEXT_TINY), "--data",

@@ -112,6 +112,7 @@ def test_the_digits_read_are_those_of_the_reference_points_in_the_encoded_exampl
     assert checked >= 6
 
 
+@pytest.mark.slow  # about 15-20 s on 2 cores: a process that loads a checkpoint; make test stays under 10 min
 def test_the_command_reports_the_base_against_the_blind_guess(perception_data, training_data, tmp_path):
     references = []
     examples = 0
