@@ -82,6 +82,23 @@ def test_the_reached_states_are_those_after_each_executed_action_but_a_solved_go
     assert [t.index for t in tasks] == list(range(len(tasks)))
 
 
+def test_states_the_source_dataset_shows_are_left_out(run, tmp_path):
+    """The run's planner did what the expert did (its own points, unwidened): a source whose demonstration of
+    instance 0 is that plan shows every state the run reached, so none is left to relabel."""
+    from sim_harness.datagen.dataset import DATAGEN_JSON
+    from sim_harness.datagen.generate import GenerationConfig, generate
+
+    source = tmp_path / "source"
+    generate(GenerationConfig(suite=SUITE, n=1, seed=0, workers=1, image_size=SIZE, widen=False), source,
+             progress=False)
+    assert len(reached_states(run, image_size=SIZE, out=tmp_path)) == 3
+    assert reached_states(run, image_size=SIZE, out=tmp_path, source=source) == []
+    settings = json.loads((source / DATAGEN_JSON).read_text())
+    (source / DATAGEN_JSON).write_text(json.dumps({**settings, "seed": 1}))
+    with pytest.raises(DatasetError, match="give the dataset of the run's suite and seed"):
+        reached_states(run, image_size=SIZE, out=tmp_path, source=source)
+
+
 def test_each_record_is_the_planners_actions_then_the_experts_and_its_example_starts_after_them(run, relabelled):
     tasks = reached_states(run, image_size=SIZE, out=relabelled)
     lines = read_demonstrations(relabelled)

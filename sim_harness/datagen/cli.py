@@ -153,6 +153,9 @@ def perception(
 def relabel(
     run: Annotated[Path, typer.Option(help="An evaluation run folder (python -m sim_harness eval --out).")],
     out: Annotated[Path, typer.Option(help="Dataset folder to write (resumed when it exists).")],
+    source: Annotated[
+        Optional[Path], typer.Option(help="The dataset the planner trained on: states its demonstrations show are left out.")
+    ] = None,
     workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
     image_size: Annotated[int, typer.Option(help="Square image side in pixels (the source dataset's).")] = 448,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -162,7 +165,7 @@ def relabel(
     from .relabel import relabel as relabel_run
 
     try:
-        stats = relabel_run(run, out, workers=workers, image_size=image_size, progress=progress)
+        stats = relabel_run(run, out, source=source, workers=workers, image_size=image_size, progress=progress)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(_summary(stats))

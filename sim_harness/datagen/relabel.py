@@ -9,10 +9,11 @@ followed by the expert's, its one example start is where the planner's actions e
 suite instance (``index`` numbers the record in the folder). The folder is a dataset like any other: ``datagen
 variant`` writes its restated or text variants, and a training stage lists it beside the source dataset.
 
-    python -m sim_harness datagen relabel --run runs/eval/containment-train --out data/relabel/containment
+    python -m sim_harness datagen relabel --run runs/eval/containment-train --source data/containment --out data/relabel/containment
 
 Only states after at least one executed action are taken: the instance's start is the source dataset's own
-example. Resuming is the same call again (records are appended in task order, as ``datagen`` appends them).
+example; with ``--source DATASET`` (the set the planner trained on) so are the states its demonstrations show (the
+planner did what the expert did up to there). Resuming is the same call again (records are appended in task order, as ``datagen`` appends them).
 """
 
 from __future__ import annotations
@@ -58,9 +59,11 @@ class RelabelTask:
     out: str
 
 
-def reached_states(run: Path, *, image_size: int, out: Path) -> list[RelabelTask]:
+def reached_states(run: Path, *, image_size: int, out: Path, source: Optional[Path] = None) -> list[RelabelTask]:
     """Every state the run's planner reached after one or more executed actions, episode by episode in index order
-    (a failed action leaves the state as it was, so it adds none); a solved episode's last state is left out."""
+    (a failed action leaves the state as it was, so it adds none); a solved episode's last state is left out, and
+    so is a state ``source`` (a dataset of the same suite and seed) already shows: one its expert's plan reaches
+    with the same actions."""
     from sim_harness.evaluation.runlog import RunFolderError, read_episodes, read_steps
 
     if not (run / "episodes.jsonl").is_file():
@@ -75,14 +78,29 @@ def reached_states(run: Path, *, image_size: int, out: Path) -> list[RelabelTask
     for step in steps:
         if step.executed_action is not None and step.result is not None and step.result.ok:
             executed.setdefault(step.episode_id, []).append((step.step, step.executed_action))
+    shown = _demonstrated_prefixes(source, episodes[0]) if source is not None else set()
     tasks: list[RelabelTask] = []
     for episode in sorted(episodes, key=lambda e: e.index):
         actions = [a for _, a in sorted(executed.get(episode.episode_id, []))]
         last = len(actions) - 1 if episode.success else len(actions)
         for k in range(1, last + 1):
+            if (episode.index, tuple(actions[:k])) in shown:
+                continue
             tasks.append(RelabelTask(len(tasks), episode.suite, episode.index, episode.seed, tuple(actions[:k]),
                                      image_size, str(out)))
     return tasks
+
+
+def _demonstrated_prefixes(source: Path, episode) -> set[tuple[int, tuple[str, ...]]]:
+    """(instance, actions) of every example start in ``source``: the states its demonstrations already show."""
+    from .dataset import read_demonstrations
+
+    settings = read_settings(source)
+    if (settings["suite"], settings["seed"]) != (episode.suite, episode.seed):
+        raise DatasetError(f"{source} holds {settings['suite']} seed {settings['seed']}, the run "
+                           f"{episode.suite} seed {episode.seed}; give the dataset of the run's suite and seed")
+    return {(d.index if d.instance is None else d.instance, tuple(d.plan[:t]))
+            for d in read_demonstrations(source) if isinstance(d, DemonstrationRecord) for t in d.starts}
 
 
 def relabel_state(task: RelabelTask) -> str:
@@ -124,19 +142,20 @@ def relabel_state(task: RelabelTask) -> str:
     return line.model_dump_json()
 
 
-def relabel(run: Path, out: Path, *, workers: int = 2, image_size: int = 448, progress: bool = True,
-            variant: Optional[VariantConfig] = None) -> dict[str, Any]:
-    """Relabel every state ``run`` reached into the dataset folder ``out`` (resumed when it exists), then write
-    its ``variant`` (adaptive 0.75 by default, as ``datagen``)."""
+def relabel(run: Path, out: Path, *, source: Optional[Path] = None, workers: int = 2, image_size: int = 448,
+            progress: bool = True, variant: Optional[VariantConfig] = None) -> dict[str, Any]:
+    """Relabel every state ``run`` reached (but those ``source`` shows) into the dataset folder ``out`` (resumed
+    when it exists), then write its ``variant`` (adaptive 0.75 by default, as ``datagen``)."""
     run, out = Path(run), Path(out)
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
-    tasks = reached_states(run, image_size=image_size, out=out)
+    tasks = reached_states(run, image_size=image_size, out=out, source=source)
     if not tasks:
         raise DatasetError(f"{run}: its planner executed no action, so it reached no state to relabel")
     suite = tasks[0].suite
     identity = {"suite": suite, "seed": tasks[0].seed, "image_size": image_size, "mid_episode": False,
-                "relabelled_run": str(run), "reached_states": len(tasks)}
+                "relabelled_run": str(run), "left_out_as_shown_by": None if source is None else str(source),
+                "reached_states": len(tasks)}
     make_folder(out)
     if (out / DATAGEN_JSON).exists():
         settings = read_settings(out)
