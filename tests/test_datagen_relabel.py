@@ -80,6 +80,7 @@ def test_the_reached_states_are_those_after_each_executed_action_but_a_solved_go
     assert [t.executed for t in tasks] == [(lines[0],)] + [tuple(plan[:k]) for k in range(1, len(plan))]
     assert [t.instance for t in tasks] == [0] + [1] * (len(plan) - 1)  # episodes in index order, the goal left out
     assert [t.index for t in tasks] == list(range(len(tasks)))
+    assert [t.instance for t in reached_states(solved, image_size=SIZE, out=tmp_path, episodes=1)] == [0]
 
 
 def test_states_the_source_dataset_shows_are_left_out(run, tmp_path):

@@ -156,6 +156,7 @@ def relabel(
     source: Annotated[
         Optional[Path], typer.Option(help="The dataset the planner trained on: states its demonstrations show are left out.")
     ] = None,
+    episodes: Annotated[Optional[int], typer.Option(help="Only the episodes of instance indices 0..N-1.")] = None,
     workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
     image_size: Annotated[int, typer.Option(help="Square image side in pixels (the source dataset's).")] = 448,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -165,7 +166,7 @@ def relabel(
     from .relabel import relabel as relabel_run
 
     try:
-        stats = relabel_run(run, out, source=source, workers=workers, image_size=image_size, progress=progress)
+        stats = relabel_run(run, out, source=source, episodes=episodes, workers=workers, image_size=image_size, progress=progress)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(_summary(stats))

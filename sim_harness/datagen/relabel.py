@@ -59,28 +59,32 @@ class RelabelTask:
     out: str
 
 
-def reached_states(run: Path, *, image_size: int, out: Path, source: Optional[Path] = None) -> list[RelabelTask]:
+def reached_states(run: Path, *, image_size: int, out: Path, source: Optional[Path] = None,
+                   episodes: Optional[int] = None) -> list[RelabelTask]:
     """Every state the run's planner reached after one or more executed actions, episode by episode in index order
     (a failed action leaves the state as it was, so it adds none); a solved episode's last state is left out, and
     so is a state ``source`` (a dataset of the same suite and seed) already shows: one its expert's plan reaches
-    with the same actions."""
+    with the same actions. ``episodes``: only those of the first that many instance indices."""
     from sim_harness.evaluation.runlog import RunFolderError, read_episodes, read_steps
 
     if not (run / "episodes.jsonl").is_file():
         raise DatasetError(f"{run}: not a readable evaluation run folder (no episodes.jsonl)")
+    limit = episodes
     try:
-        episodes, steps = read_episodes(run), read_steps(run)
+        finished, steps = read_episodes(run), read_steps(run)
     except (OSError, ValueError, RunFolderError) as exc:
         raise DatasetError(f"{run}: not a readable evaluation run folder ({exc})") from exc
-    if not episodes:
+    if not finished:
         raise DatasetError(f"{run}: the run has no finished episode")
     executed: dict[str, list[tuple[int, str]]] = {}
     for step in steps:
         if step.executed_action is not None and step.result is not None and step.result.ok:
             executed.setdefault(step.episode_id, []).append((step.step, step.executed_action))
-    shown = _demonstrated_prefixes(source, episodes[0]) if source is not None else set()
+    shown = _demonstrated_prefixes(source, finished[0]) if source is not None else set()
     tasks: list[RelabelTask] = []
-    for episode in sorted(episodes, key=lambda e: e.index):
+    for episode in sorted(finished, key=lambda e: e.index):
+        if limit is not None and episode.index >= limit:
+            continue
         actions = [a for _, a in sorted(executed.get(episode.episode_id, []))]
         last = len(actions) - 1 if episode.success else len(actions)
         for k in range(1, last + 1):
@@ -142,20 +146,20 @@ def relabel_state(task: RelabelTask) -> str:
     return line.model_dump_json()
 
 
-def relabel(run: Path, out: Path, *, source: Optional[Path] = None, workers: int = 2, image_size: int = 448,
-            progress: bool = True, variant: Optional[VariantConfig] = None) -> dict[str, Any]:
+def relabel(run: Path, out: Path, *, source: Optional[Path] = None, episodes: Optional[int] = None, workers: int = 2,
+            image_size: int = 448, progress: bool = True, variant: Optional[VariantConfig] = None) -> dict[str, Any]:
     """Relabel every state ``run`` reached (but those ``source`` shows) into the dataset folder ``out`` (resumed
     when it exists), then write its ``variant`` (adaptive 0.75 by default, as ``datagen``)."""
     run, out = Path(run), Path(out)
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
-    tasks = reached_states(run, image_size=image_size, out=out, source=source)
+    tasks = reached_states(run, image_size=image_size, out=out, source=source, episodes=episodes)
     if not tasks:
         raise DatasetError(f"{run}: its planner executed no action, so it reached no state to relabel")
     suite = tasks[0].suite
     identity = {"suite": suite, "seed": tasks[0].seed, "image_size": image_size, "mid_episode": False,
                 "relabelled_run": str(run), "left_out_as_shown_by": None if source is None else str(source),
-                "reached_states": len(tasks)}
+                "episodes": episodes, "reached_states": len(tasks)}
     make_folder(out)
     if (out / DATAGEN_JSON).exists():
         settings = read_settings(out)
