@@ -94,6 +94,16 @@ def test_states_the_source_dataset_shows_are_left_out(run, tmp_path):
              progress=False)
     assert len(reached_states(run, image_size=SIZE, out=tmp_path)) == 3
     assert reached_states(run, image_size=SIZE, out=tmp_path, source=source) == []
+    lines = [format_action(a) for a in _expert_plan(0)[:3]]
+    nudged = lines[2][: lines[2].rindex(",")] + ", 1)"  # the third action's place elsewhere: a state no demo shows
+    steps = [_step(0, 0, lines[0], True), _step(0, 1, lines[1], True), _step(0, 2, nudged, True)]
+    new = _write_run(tmp_path / "new", [_episode(0, False, 3)], steps)
+    assert [t.executed for t in reached_states(new, image_size=SIZE, out=tmp_path, source=source)] == [
+        (*lines[:2], nudged)]
+    # A relabelled source names its instance: the states it shows are that instance's, whatever its index.
+    demo = json.loads((source / DEMONSTRATIONS).read_text())
+    (source / DEMONSTRATIONS).write_text(json.dumps({**demo, "index": 7, "instance": 0}) + "\n")
+    assert reached_states(run, image_size=SIZE, out=tmp_path, source=source) == []
     settings = json.loads((source / DATAGEN_JSON).read_text())
     (source / DATAGEN_JSON).write_text(json.dumps({**settings, "seed": 1}))
     with pytest.raises(DatasetError, match="give the dataset of the run's suite and seed"):
@@ -159,6 +169,14 @@ def test_bad_input_is_refused_with_what_is_wrong(run, relabelled, tmp_path):
         relabel(tmp_path / "nothing", tmp_path / "out", workers=1, image_size=SIZE, progress=False)
     with pytest.raises(DatasetError, match="written from another run or with other settings"):
         relabel(run, relabelled, workers=1, image_size=SIZE * 2, progress=False)
+    damaged = _write_run(tmp_path / "damaged", [_episode(0, False, 1), _episode(1, False, 1)], [])
+    text = (damaged / "episodes.jsonl").read_text().splitlines()
+    (damaged / "episodes.jsonl").write_text(text[0][:30] + "\n" + text[1] + "\n")
+    with pytest.raises(DatasetError, match=r"damaged.*not a readable evaluation run folder \(.*line 1 is not JSON"):
+        reached_states(damaged, image_size=SIZE, out=tmp_path)
+    empty = _write_run(tmp_path / "empty", [], [])
+    with pytest.raises(DatasetError, match="empty: the run has no finished episode"):
+        reached_states(empty, image_size=SIZE, out=tmp_path)
     unsolved = _write_run(tmp_path / "idle", [_episode(0, False, 1)], [_step(0, 0, "pick(bowl_9)", False)])
     with pytest.raises(DatasetError, match="reached no state"):
         relabel(unsolved, tmp_path / "out2", workers=1, image_size=SIZE, progress=False)
