@@ -91,7 +91,9 @@ def _in_flight(url: str, planner: str) -> float:
 
 
 def test_a_full_queue_is_a_503_with_retry_after_and_the_deadline_a_504(tiny_checkpoint):
-    timeout_s = 6.0  # the long call holds the slot this long: the patient client below must meet a full queue
+    # The long call holds the slot this long: the patient client below must meet a full queue. Its 8,192 tokens take
+    # about 15 s on this machine's CPU; 3 s leaves five times that margin (at 6 s one suite run here saw it finish).
+    timeout_s = 3.0
     with serve(tiny_checkpoint, queue_size=1, request_timeout_s=timeout_s) as server:
         planner = httpx.get(server.url + "/planners").json()["default"]
         long_call = {}
@@ -123,7 +125,8 @@ def test_a_full_queue_is_a_503_with_retry_after_and_the_deadline_a_504(tiny_chec
         assert plan.usage.completion_tokens > 0 and waited >= 1.0
 
         late = long_call["response"]
-        assert late.status_code == 504 and late.json()["error"]["code"] == "deadline_exceeded"
+        assert late.status_code == 504, (long_call["seconds"], late.json().get("usage"), late.json().get("finish_reason"))
+        assert late.json()["error"]["code"] == "deadline_exceeded"
         assert timeout_s <= long_call["seconds"] < timeout_s + 2
         assert _in_flight(server.url, planner) == 0
 
