@@ -133,3 +133,28 @@ def test_a_failing_endpoint_backs_off_doubling_honours_retry_after_and_rejoins_o
         assert member.failures == 0 and pool.next_retry_in() == 0.0 and pool.pick() is member
     finally:
         pool.close()
+
+
+def test_a_process_joining_a_run_goes_on_with_the_endpoints_that_answer(two_servers, monkeypatch):
+    """A Ray worker started after an endpoint was lost: the driver checked every endpoint at the run's start, so the
+    lost one has left the rotation and the worker uses the rest; with none answering it says which and why. A run's
+    start still refuses an endpoint that does not answer."""
+    from sim_harness.evaluation import endpoints
+
+    live = two_servers[0].url
+    dead = random_server().start()
+    dead_url = dead.url
+    dead.stop()
+    connect = dict(planner=None, api_key=None, request_timeout_s=10, backoff_s=0.05)
+    with pytest.raises(PlannerConfigError, match=f"{dead_url} is not a usable planner server"):
+        EndpointPool.connect([dead_url, live], ready_timeout_s=1.0, **connect)
+    monkeypatch.setattr(endpoints, "JOIN_READY_S", 0.5)
+    monkeypatch.setattr(endpoints, "JOINING_A_RUN", True)
+    pool = EndpointPool.connect([dead_url, live], ready_timeout_s=60.0, **connect)
+    try:
+        assert [m.url for m in pool.members] == [live]
+    finally:
+        for member in pool.members:
+            member.client.close()
+    with pytest.raises(PlannerConfigError, match=f"no endpoint of the run answers: {dead_url}"):
+        EndpointPool.connect([dead_url], ready_timeout_s=60.0, **connect)

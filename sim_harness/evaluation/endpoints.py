@@ -21,6 +21,12 @@ from typing import Any, Optional, Sequence
 
 from .planners import Outage, PlannerConfigError
 
+# A process that joins a run underway (a Ray worker: the driver has waited for every endpoint and checked them)
+# goes on with the endpoints that answer within JOIN_READY_S; one that does not has left the rotation, as it would
+# have in the driver's pool. ray_backend sets it in its workers; a run's start still needs every endpoint.
+JOINING_A_RUN = False
+JOIN_READY_S = 5.0
+
 
 @dataclass
 class Member:
@@ -63,16 +69,21 @@ class EndpointPool:
         if len(set(urls)) != len(urls):
             raise PlannerConfigError(f"--endpoint names the same server twice: {', '.join(urls)}")
         members: list[Member] = []
+        gone: list[str] = []
         try:
             for url in urls:
                 # The client's own 503 retries are off: retries happen in the planner, where they are counted.
                 client = PlannerClient(url, api_key=api_key, timeout=request_timeout_s, max_retries=0)
                 try:
-                    client.wait_ready(timeout=ready_timeout_s)
+                    client.wait_ready(timeout=min(ready_timeout_s, JOIN_READY_S) if JOINING_A_RUN else ready_timeout_s)
                     members.append(Member(url, client, client.planners(), client.version(), backoff_s))
                 except PlannerError as exc:
                     client.close()
-                    raise PlannerConfigError(f"{url} is not a usable planner server: {exc}") from exc
+                    if not JOINING_A_RUN:
+                        raise PlannerConfigError(f"{url} is not a usable planner server: {exc}") from exc
+                    gone.append(f"{url} ({exc})")
+            if not members:
+                raise PlannerConfigError(f"no endpoint of the run answers: {'; '.join(gone)}")
             name = planner or members[0].planners.default
             hashes = {}
             for member in members:

@@ -47,6 +47,10 @@ _planners: dict[bytes, EpisodePlanner] = {}
 def _episode(kind: str, planner_config: PlannerConfig, suite: str, index: int, seed: int, limits: EpisodeLimits):
     key = pickle.dumps((kind, planner_config))  # PlannerConfig holds a dict: not hashable itself
     if key not in _planners:
+        from . import endpoints
+
+        # This process joins a run underway: an endpoint lost before it started has left the rotation, not the run.
+        endpoints.JOINING_A_RUN = True
         _planners[key] = make_planner(kind, planner_config)
     return run_episode(_planners[key], suite, index, seed, limits)
 
