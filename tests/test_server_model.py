@@ -125,7 +125,8 @@ def test_a_full_queue_is_a_503_with_retry_after_and_the_deadline_a_504(tiny_chec
         assert plan.usage.completion_tokens > 0 and waited >= 1.0
 
         late = long_call["response"]
-        assert late.status_code == 504, (long_call["seconds"], late.json().get("usage"), late.json().get("finish_reason"))
+        assert late.status_code == 504, (long_call["seconds"], late.json().get("usage"),
+                                         late.json().get("finish_reason"))
         assert late.json()["error"]["code"] == "deadline_exceeded"
         assert timeout_s <= long_call["seconds"] < timeout_s + 2
         assert _in_flight(server.url, planner) == 0

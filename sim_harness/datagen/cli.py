@@ -154,7 +154,8 @@ def relabel(
     run: Annotated[Path, typer.Option(help="An evaluation run folder (python -m sim_harness eval --out).")],
     out: Annotated[Path, typer.Option(help="Dataset folder to write (resumed when it exists).")],
     source: Annotated[
-        Optional[Path], typer.Option(help="The dataset the planner trained on: states its demonstrations show are left out.")
+        Optional[Path],
+        typer.Option(help="The dataset the planner trained on: states its demonstrations show are left out."),
     ] = None,
     episodes: Annotated[Optional[int], typer.Option(help="Only the episodes of instance indices 0..N-1.")] = None,
     workers: Annotated[int, typer.Option(help="Simulation processes.")] = 2,
@@ -166,7 +167,8 @@ def relabel(
     from .relabel import relabel as relabel_run
 
     try:
-        stats = relabel_run(run, out, source=source, episodes=episodes, workers=workers, image_size=image_size, progress=progress)
+        stats = relabel_run(run, out, source=source, episodes=episodes, workers=workers, image_size=image_size,
+                            progress=progress)
     except (DatasetError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(_summary(stats))

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import io
 import math
-from functools import partial
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Optional
 
@@ -109,7 +109,7 @@ def _free_area(env, region: str) -> float:
 
 
 def replay(env, instance, plan: list[Action], *, starts: list[int], out: Path,
-            index: Optional[int] = None) -> DemonstrationLine:
+           index: Optional[int] = None) -> DemonstrationLine:
     """Replay ``plan`` from the instance's start, recording the example ``starts`` and every state after them that
     ends a subgoal. ``index``: the record's number when it is not the instance's (a relabelled state)."""
     skip = partial(_skipped, instance, index=index)

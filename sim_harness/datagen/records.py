@@ -127,7 +127,8 @@ def example_features():
         "metrics": metrics,
     }
     return Features({
-        "id": text, "suite": text, "seed": integer, "index": integer, "instance": integer, "t": integer, "family": text, "goal": text,
+        "id": text, "suite": text, "seed": integer, "index": integer, "instance": integer, "t": integer,
+        "family": text, "goal": text,
         "objects": List({"name": text, "point": List(real)}), "constraints": List(text), "n_arms": integer,
         "image": text, "style": text, "k": integer, "trace": text, "plan": List(text), "steps": List(step),
         "occupancy_ratio": real, "n_prerequisites": integer, "sorting_regime": text,

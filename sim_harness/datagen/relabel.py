@@ -9,11 +9,13 @@ followed by the expert's, its one example start is where the planner's actions e
 suite instance (``index`` numbers the record in the folder). The folder is a dataset like any other: ``datagen
 variant`` writes its restated or text variants, and a training stage lists it beside the source dataset.
 
-    python -m sim_harness datagen relabel --run runs/eval/containment-train --source data/containment --out data/relabel/containment
+    python -m sim_harness datagen relabel --run runs/eval/containment-train --source data/containment \
+        --out data/relabel/containment
 
 Only states after at least one executed action are taken: the instance's start is the source dataset's own
 example; with ``--source DATASET`` (the set the planner trained on) so are the states its demonstrations show (the
-planner did what the expert did up to there). Resuming is the same call again (records are appended in task order, as ``datagen`` appends them).
+planner did what the expert did up to there). Resuming is the same call again (records are appended in task order,
+as ``datagen`` appends them).
 """
 
 from __future__ import annotations
@@ -69,7 +71,6 @@ def reached_states(run: Path, *, image_size: int, out: Path, source: Optional[Pa
 
     if not (run / "episodes.jsonl").is_file():
         raise DatasetError(f"{run}: not a readable evaluation run folder (no episodes.jsonl)")
-    limit = episodes
     try:
         finished, steps = read_episodes(run), read_steps(run)
     except (OSError, ValueError, RunFolderError) as exc:
@@ -83,7 +84,7 @@ def reached_states(run: Path, *, image_size: int, out: Path, source: Optional[Pa
     shown = _demonstrated_prefixes(source, finished[0]) if source is not None else set()
     tasks: list[RelabelTask] = []
     for episode in sorted(finished, key=lambda e: e.index):
-        if limit is not None and episode.index >= limit:
+        if episodes is not None and episode.index >= episodes:
             continue
         actions = [a for _, a in sorted(executed.get(episode.episode_id, []))]
         last = len(actions) - 1 if episode.success else len(actions)
@@ -188,7 +189,8 @@ def relabel(run: Path, out: Path, *, source: Optional[Path] = None, episodes: Op
             pool.shutdown(wait=True, cancel_futures=True)
     n = sum(len(d.starts) for d in log.demonstrations())
     if n == 0:
-        raise DatasetError(f"none of the {len(tasks)} reached states could be relabelled; see {out}/demonstrations.jsonl")
+        raise DatasetError(f"none of the {len(tasks)} reached states could be relabelled; "
+                           f"see {out}/demonstrations.jsonl")
     write_atomic(out / DATAGEN_JSON, json.dumps({**identity, "n": n, "created_with": git_state()}, indent=2) + "\n")
     return write_variant(out, out, variant or VariantConfig(), n=n)
 
