@@ -6,8 +6,8 @@ Z_gt, the pooled features of the ground-truth future image. A checkpoint with ``
 decodes with Z (``planner.decoding``). f_phi is saved next to the adapter as one safetensors file whose metadata
 records its shape.
 
-Z_gt (``encode_visual_targets``): E is the vision tower up to its patch merger, i.e.
-``get_image_features(...).pooler_output``: one row per merged 2 x 2 patch block, already in the language model's
+Z_gt (``encode_visual_targets``): E is the base model's frozen vision tower (``frozen_vision_encoder``) up to its
+patch merger, i.e. its ``pooler_output``: one row per merged 2 x 2 patch block, already in the language model's
 width (d_E = d for Qwen3-VL), which is what Stage 1 and the oracle mode write in place of the pads. DeepStack
 features are not part of a thought. Pooling is 2-D over the merged grid (rows in raster order) to a fixed
 sqrt(K) x sqrt(K) grid, so target k always covers the same region of the image.
@@ -134,13 +134,29 @@ def pool_to_grid(features: torch.Tensor, grid_hw: tuple[int, int], k: int) -> to
     return pooled.flatten(2)[0].T.contiguous()  # [K, d_E], row-major over the grid
 
 
+FROZEN_ENCODER_ATTR = "_apivot_frozen_vision_encoder"  # set by planner.modeling.apply_adapter when it merges
+
+
+def frozen_vision_encoder(model) -> torch.nn.Module:
+    """E, the base model's own vision tower: what Z_gt is encoded with, whatever the adapter trained.
+
+    A checkpoint trained with ``train_vision_tower`` (LoRA) reads its observations through a trained copy of the
+    tower (PEFT ``modules_to_save``) and keeps E beside it: unmerged, as the copy's ``original_module``; merged, as
+    the attribute ``apply_adapter`` leaves on the model. Every other model's tower is E itself."""
+    kept = getattr(model, FROZEN_ENCODER_ATTR, None)
+    if kept is not None:
+        return kept
+    visual = model.model.visual
+    return getattr(visual, "original_module", visual)
+
+
 @torch.no_grad()
 def encode_visual_targets(model, processor, images: list[Image.Image], *, k: int, size: Optional[int]) -> torch.Tensor:
     """Z_gt of each image: [n, K, d_E] float32 on the cpu (the tower runs in the model's dtype, in eval mode).
 
     ``size``: resize each image to this square first (a run's ``visual_target_size``); None keeps the image's size.
     """
-    vision = model.model.visual
+    vision = frozen_vision_encoder(model)
     merge = vision.spatial_merge_size
     device, dtype = next(vision.parameters()).device, next(vision.parameters()).dtype
     if not images:
@@ -152,9 +168,10 @@ def encode_visual_targets(model, processor, images: list[Image.Image], *, k: int
     try:
         pixels = processor.image_processor(images=images, return_tensors="pt")
         grid = pixels["image_grid_thw"].to(device)  # [n, 3]: (t, h, w) in patches
-        features = model.model.get_image_features(pixels["pixel_values"].to(device, dtype), grid).pooler_output
+        merged = vision(pixels["pixel_values"].to(device, dtype), grid_thw=grid).pooler_output  # [sum h*w / merge^2, d_E]
     finally:
         vision.train(was_training)
+    features = torch.split(merged, (grid.prod(-1) // merge**2).tolist())
     out = []
     for feats, (t, h, w) in zip(features, grid.tolist()):
         if t != 1:

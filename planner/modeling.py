@@ -25,7 +25,7 @@ from tokenizers import AddedToken
 from transformers import Qwen3VLForConditionalGeneration, Qwen3VLProcessor
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
-from .latent import ProjectionHead, load_projection_head
+from .latent import FROZEN_ENCODER_ATTR, ProjectionHead, frozen_vision_encoder, load_projection_head
 from .manifest import Manifest, ManifestError, VisualThoughtTokens, resolve_ref
 
 log = logging.getLogger(__name__)
@@ -207,7 +207,15 @@ def apply_adapter(model: Qwen3VLForConditionalGeneration, adapter_dir: str, *, m
     except (OSError, ValueError, RuntimeError, KeyError) as exc:
         raise ModelLoadError(f"cannot apply the adapter {adapter_dir}: {type(exc).__name__}: {exc}") from exc
     # Unmerged: the model itself, its targeted layers now LoRA layers that add B A x to the base's output.
-    return peft_model.merge_and_unload().eval() if merge else peft_model.get_base_model().eval()
+    if not merge:
+        return peft_model.get_base_model().eval()
+    frozen_encoder = frozen_vision_encoder(peft_model.get_base_model())
+    merged = peft_model.merge_and_unload().eval()
+    if merged.model.visual is not frozen_encoder:
+        # The adapter trained a copy of the vision tower; E stays for Z_gt (oracle latents). Not a registered
+        # submodule, so it is in neither the state dict nor the parameter count.
+        object.__setattr__(merged, FROZEN_ENCODER_ATTR, frozen_encoder)
+    return merged
 
 
 def shared_copy(model: torch.nn.Module) -> torch.nn.Module:

@@ -257,9 +257,7 @@ def test_a_base_build_may_train_the_vision_tower_but_no_stage_with_visual_target
     trained = load_file(str(out / "base" / "model.safetensors"))
     original = load_file(str(tiny_checkpoint / "base" / "model.safetensors"))
     assert any(not torch.equal(trained[n], original[n]) for n in original if ".visual." in n)
-    with pytest.raises(ValueError, match="needs full_finetune"):
-        tiny_config(tiny_checkpoint, out, training_data, train_vision_tower=True)
-    with pytest.raises(ValueError, match="cannot train at the same time"):
+    with pytest.raises(ValueError, match="cannot train it at the same time"):
         tiny_config(tiny_checkpoint, out, training_data, full_finetune=True, train_vision_tower=True,
                     stages=[StageConfig(name="generation", data=str(training_data["always"]), lambda_vis=5.0)])
 
@@ -318,3 +316,70 @@ def test_the_cli_names_what_is_wrong(tiny_checkpoint, training_data, tmp_path):
         run_curriculum(tiny_config(tiny_checkpoint, tmp_path / "out2", training_data), only_stage=4)
     with pytest.raises(TrainingError, match="starts from .*1-comprehension, which is not trained yet"):
         run_curriculum(tiny_config(tiny_checkpoint, tmp_path / "out3", training_data), only_stage=2, progress=False)
+
+
+def _tower_outputs(model, image) -> tuple[torch.Tensor, torch.Tensor]:
+    """(what the planner's observations go through, Z_gt's encoder E) of one image: their pooled features."""
+    from planner.latent import frozen_vision_encoder
+
+    pixels = model_inputs_pixels(model, image)
+    with torch.no_grad():
+        seen = model.model.visual(*pixels).pooler_output
+        encoded = frozen_vision_encoder(model)(*pixels).pooler_output
+    return seen, encoded
+
+
+def model_inputs_pixels(model, image):
+    from planner.modeling import load_processor
+
+    processor = load_processor(str(ROOT / "checkpoints" / "tiny-base" / "base"))
+    out = processor.image_processor(images=[image], return_tensors="pt")
+    return out["pixel_values"].to(model.dtype), out["image_grid_thw"]
+
+
+def test_a_lora_run_trains_a_copy_of_the_vision_tower_and_z_gt_stays_the_frozen_towers(
+    trained_run, tiny_checkpoint, training_data, tmp_path
+):
+    """``train_vision_tower`` with LoRA: the adapter saves a trained copy of the tower, the served planner sees
+    through it, and Z_gt (training's targets, the oracle's latents) still come from the base's frozen tower, also
+    when the run continues an adapter that never trained the tower."""
+    import shutil
+
+    from planner.latent import encode_visual_targets
+    from planner.modeling import load_base_model
+
+    out = tmp_path / "tower"
+    stages = out / "run" / "stages"
+    stages.mkdir(parents=True)
+    shutil.copytree(trained_run, stages / "1-adaptive", ignore=shutil.ignore_patterns("run"))  # it trained no tower
+    config = tiny_config(
+        tiny_checkpoint, out, training_data, name="tower", train_vision_tower=True,
+        optim={"lr": 1e-2, "batch_size": 1, "grad_accum": 1, "max_steps": 1, "warmup_ratio": 0.0},
+        stages=[StageConfig(name="adaptive", data=str(training_data["adaptive"]), lambda_vis=5.0),
+                StageConfig(name="more", data=str(training_data["adaptive"]), lambda_vis=5.0)],
+    )
+    run_curriculum(config, progress=False)
+
+    saved = load_file(str(out / "adapter" / "adapter_model.safetensors"))
+    original = load_file(str(tiny_checkpoint / "base" / "model.safetensors"))
+    tower = {k.removeprefix("base_model.model."): v for k, v in saved.items() if ".visual." in k}
+    assert set(tower) == {n for n in original if ".visual." in n}
+    assert any(not torch.equal(v, original[n]) for n, v in tower.items())
+    assert "visual" in json.loads((out / "adapter" / "adapter_config.json").read_text())["modules_to_save"]
+    from planner.modeling import VisualThoughtTokenIds
+    from training.model import lora_config
+
+    new = lora_config(config, VisualThoughtTokenIds(start=1, pad=2, end=3))  # a new adapter, not a continued one
+    frozen = lora_config(config.model_copy(update={"train_vision_tower": False}), VisualThoughtTokenIds(1, 2, 3))
+    assert "visual" in new.modules_to_save and "visual" not in (frozen.modules_to_save or [])
+
+    image = load_image(ROOT / "docs" / "scenes" / "containment.png")
+    base = load_base_model(str(tiny_checkpoint / "base"), device=torch.device("cpu"), dtype=torch.float32)
+    base_seen, _ = _tower_outputs(base, image)
+    bundle = load_planner(out).bundle  # merged, as served
+    seen, encoded = _tower_outputs(bundle.model, image)
+    assert not torch.allclose(seen, base_seen, atol=1e-4)  # it sees through the trained copy
+    torch.testing.assert_close(encoded, base_seen, rtol=0, atol=0)
+    targets = encode_visual_targets(bundle.model, bundle.processor, [image], k=K, size=bundle.visual_target_size)
+    torch.testing.assert_close(targets, encode_visual_targets(base, bundle.processor, [image], k=K,
+                                                              size=bundle.visual_target_size), rtol=0, atol=0)

@@ -119,8 +119,10 @@ class TrainConfig(_Section):
     # true: train every language-model weight (embeddings and lm_head included, never the vision tower) and save a
     # plain base model folder; false: LoRA + the new token rows.
     full_finetune: bool = False
-    # Only with full_finetune, for building a base (the role of VLM pretraining): the vision tower trains too. The
-    # curriculum itself never trains it, since Z_gt is that tower's own output.
+    # The vision tower trains too. With full_finetune (building a base, the role of VLM pretraining) the tower itself
+    # trains, so no stage of that run may need visual targets. With LoRA a trained copy of the tower is saved in the
+    # adapter (PEFT modules_to_save) and the base's own tower stays frozen beside it: Z_gt is still that frozen
+    # encoder's output (seed 3.2), while the planner's observations go through the trained copy.
     train_vision_tower: bool = False
     f_phi_hidden: Optional[int] = Field(None, ge=1)  # a new f_phi (base without one): None = one Linear
     visual_target_size: Optional[int] = Field(None, ge=32)  # future images resized to this square before encoding
@@ -147,13 +149,11 @@ class TrainConfig(_Section):
             raise ValueError(f"stage names must be unique, got {names}")
         if not self.stages:
             raise ValueError("at least one stage is needed")
-        if self.train_vision_tower and not self.full_finetune:
-            raise ValueError("train_vision_tower needs full_finetune = true (a LoRA run never trains the vision tower)")
         for stage in self.stages:
-            if self.train_vision_tower and stage.needs_visual_targets:
+            if self.train_vision_tower and self.full_finetune and stage.needs_visual_targets:
                 raise ValueError(
-                    f"stage {stage.name!r}: visual targets come from the vision tower, so it cannot train at the same "
-                    "time (train_vision_tower = false)"
+                    f"stage {stage.name!r}: visual targets come from the vision tower, so a full fine-tune cannot "
+                    "train it at the same time (train_vision_tower = false, or LoRA, which trains a copy)"
                 )
             if self.prompt_style == "text" and stage.needs_visual_targets:
                 raise ValueError(

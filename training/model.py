@@ -3,13 +3,14 @@ f_phi, Stage 1's ground-truth injection, and the stage result folders in the che
 
 What trains (seed appendix B, "Training and Compute"):
 - LoRA (r 16, alpha 32) on the language model's q/k/v/o/gate/up/down projections only; the vision tower stays frozen,
-  since Z_gt is its own output;
+  since Z_gt is its own output (with ``train_vision_tower`` a copy of it trains and is saved in the adapter, while
+  the frozen original still encodes Z_gt);
 - the rows of the three visual-thought tokens in ``embed_tokens`` and in the untied ``lm_head`` (PEFT
   ``trainable_token_indices``: only those rows train and are saved);
 - f_phi, in the stages whose lambda_vis > 0.
 With ``full_finetune`` every language-model weight trains instead (embeddings and lm_head whole), and the result is
-a plain base model folder; only there may ``train_vision_tower`` train the vision tower as well (building a base, the
-role VLM pretraining plays), never in a stage that needs visual targets.
+a plain base model folder; there ``train_vision_tower`` trains the vision tower itself (building a base, the role VLM
+pretraining plays), never in a stage that needs visual targets.
 
 Shapes: B batch, L sequence, d hidden size, V vocabulary rows, N visual thoughts, K pads each, d_E feature size.
 """
@@ -26,9 +27,16 @@ from typing import Optional
 import torch
 import torch.nn.functional as F
 from peft import LoraConfig, PeftModel, get_peft_model
+from peft.utils.other import _set_trainable
 from torch import nn
 
-from planner.latent import ProjectionHead, ProjectionHeadConfig, load_projection_head, save_projection_head
+from planner.latent import (
+    ProjectionHead,
+    ProjectionHeadConfig,
+    frozen_vision_encoder,
+    load_projection_head,
+    save_projection_head,
+)
 from planner.manifest import MANIFEST_NAME, Manifest, ManifestError, resolve_ref, write_hashes
 from planner.modeling import (
     ImageTextProcessor,
@@ -44,6 +52,7 @@ from .config import TrainConfig
 from .data import Restatement
 
 ADAPTER_DIR = "adapter"
+VISION_TOWER = "visual"  # Qwen3VLModel's vision tower, by the name PEFT's modules_to_save matches
 BASE_DIR = "base"
 F_PHI_FILE = "f_phi.safetensors"
 
@@ -134,6 +143,8 @@ def lora_config(config: TrainConfig, vt_ids: VisualThoughtTokenIds) -> LoraConfi
     rows = list(vt_ids.as_tuple())
     embeddings = {"modules_to_save": ["embed_tokens", "lm_head"]} if config.lora.train_embeddings else {
         "trainable_token_indices": {"embed_tokens": rows, "lm_head": rows}}
+    if config.train_vision_tower:
+        embeddings["modules_to_save"] = [*embeddings.get("modules_to_save", []), VISION_TOWER]
     return LoraConfig(
         r=config.lora.r,
         lora_alpha=config.lora.alpha,
@@ -188,10 +199,12 @@ def prepare_trainee(
     else:
         if adapter is not None:
             peft_or_model = PeftModel.from_pretrained(model, str(adapter), is_trainable=True)
+            if config.train_vision_tower:
+                train_vision_tower_copy(peft_or_model)
         else:
             peft_or_model = get_peft_model(model, lora_config(config, vt_ids))
         qwen = peft_or_model.get_base_model()
-    if not config.train_vision_tower:
+    if not (config.full_finetune and config.train_vision_tower):
         check_vision_tower_frozen(qwen)
 
     text, vision = qwen.config.text_config, qwen.config.vision_config
@@ -213,12 +226,27 @@ def prepare_trainee(
     return Trainee(peft_or_model, qwen, processor, vt_ids, f_phi, config.full_finetune)
 
 
+def train_vision_tower_copy(peft_model: PeftModel) -> None:
+    """A continued adapter that did not train the tower starts to: a trained copy of it joins the adapter's
+    ``modules_to_save`` (initialised as the base's tower, which stays frozen beside it for Z_gt)."""
+    adapter_config = peft_model.peft_config[peft_model.active_adapter]
+    saved = list(adapter_config.modules_to_save or [])
+    if VISION_TOWER in saved:
+        return
+    adapter_config.modules_to_save = [*saved, VISION_TOWER]
+    # PEFT's own call for wrapping modules_to_save (what get_peft_model does for a new adapter); public API has no
+    # way to add one to a loaded adapter.
+    _set_trainable(peft_model, peft_model.active_adapter, module_names=[VISION_TOWER], inference_mode=False)
+
+
 def check_vision_tower_frozen(qwen: nn.Module) -> None:
-    """Z_gt is the vision tower's own output, so nothing in it may train: no LoRA layer, no trainable weight."""
-    for name, module in qwen.model.visual.named_modules():
+    """Z_gt is the frozen vision encoder's output (E, ``planner.latent.frozen_vision_encoder``), so nothing in it may
+    train: no LoRA layer, no trainable weight."""
+    encoder = frozen_vision_encoder(qwen)
+    for name, module in encoder.named_modules():
         if hasattr(module, "lora_A"):
             raise ModelSetupError(f"LoRA reached the vision tower ({name}); restrict lora.target_modules")
-    trainable = [n for n, p in qwen.model.visual.named_parameters() if p.requires_grad]
+    trainable = [n for n, p in encoder.named_parameters() if p.requires_grad]
     if trainable:
         raise ModelSetupError(f"vision tower weights would train: {trainable[:3]}")
 

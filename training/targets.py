@@ -21,7 +21,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from planner.latent import encode_visual_targets
+from planner.latent import encode_visual_targets, frozen_vision_encoder
 
 from .collator import load_image
 
@@ -38,7 +38,7 @@ def image_key(path: str | Path) -> str:
 def encoder_fingerprint(model, processor, k: int, size: Optional[int]) -> str:
     """A digest of everything Z_gt depends on: the vision tower's weights and config, the image processor, K, size."""
     digest = hashlib.sha256()
-    vision = model.model.visual
+    vision = frozen_vision_encoder(model)
     digest.update(json.dumps(vision.config.to_dict(), sort_keys=True, default=str).encode())
     digest.update(json.dumps(processor.image_processor.to_dict(), sort_keys=True, default=str).encode())
     digest.update(f"k={k};size={size}".encode())
