@@ -41,6 +41,24 @@ def targets(trainee, training_data, tmp_path_factory):
 # ---- config ----------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("train_embeddings", [False, True])
+@pytest.mark.parametrize("train_vision_tower", [False, True])
+def test_the_adapter_saves_the_vision_tower_and_the_embeddings_only_when_asked(train_embeddings, train_vision_tower):
+    from planner.modeling import VisualThoughtTokenIds
+    from training.model import lora_config
+
+    config = TrainConfig(lora={"r": 8, "alpha": 16, "train_embeddings": train_embeddings},
+                         train_vision_tower=train_vision_tower)
+    adapter = lora_config(config, VisualThoughtTokenIds(start=7, pad=8, end=9))
+    saved = (["embed_tokens", "lm_head"] if train_embeddings else []) + (["visual"] if train_vision_tower else [])
+    assert sorted(adapter.modules_to_save or []) == sorted(saved)
+    # Without the whole embedding, only the visual-thought rows of it (and of lm_head) train.
+    rows = None if train_embeddings else {"embed_tokens": [7, 8, 9], "lm_head": [7, 8, 9]}
+    assert adapter.trainable_token_indices == rows
+    assert (adapter.r, adapter.lora_alpha, adapter.bias) == (8, 16, "none")
+    assert "visual" not in str(adapter.target_modules)  # LoRA stays off the tower; a copy of it trains instead
+
+
 def test_the_defaults_are_the_seeds_hyperparameters():
     config = TrainConfig()
     assert (config.lora.r, config.lora.alpha) == (16, 32)
