@@ -47,7 +47,7 @@ def test_the_adapter_saves_the_vision_tower_and_the_embeddings_only_when_asked(t
     from planner.modeling import VisualThoughtTokenIds
     from training.model import lora_config
 
-    config = TrainConfig(lora={"r": 8, "alpha": 16, "train_embeddings": train_embeddings},
+    config = TrainConfig(lora={"r": 4, "alpha": 16, "dropout": 0.1, "train_embeddings": train_embeddings},
                          train_vision_tower=train_vision_tower)
     adapter = lora_config(config, VisualThoughtTokenIds(start=7, pad=8, end=9))
     saved = (["embed_tokens", "lm_head"] if train_embeddings else []) + (["visual"] if train_vision_tower else [])
@@ -55,8 +55,31 @@ def test_the_adapter_saves_the_vision_tower_and_the_embeddings_only_when_asked(t
     # Without the whole embedding, only the visual-thought rows of it (and of lm_head) train.
     rows = None if train_embeddings else {"embed_tokens": [7, 8, 9], "lm_head": [7, 8, 9]}
     assert adapter.trainable_token_indices == rows
-    assert (adapter.r, adapter.lora_alpha, adapter.bias) == (8, 16, "none")
+    assert (adapter.r, adapter.lora_alpha, adapter.lora_dropout, adapter.bias) == (4, 16, 0.1, "none")  # not PEFT's defaults
     assert "visual" not in str(adapter.target_modules)  # LoRA stays off the tower; a copy of it trains instead
+
+
+def test_a_lora_on_the_vision_tower_is_refused_naming_the_layer(tiny_checkpoint, tmp_path):
+    from training.model import ModelSetupError
+
+    # Z_gt is the frozen tower's output: a LoRA on its attention (`qkv` is the tower's name alone) would move it.
+    config = TrainConfig(base_model=str(tiny_checkpoint), out=str(tmp_path), lora={"target_modules": ["q_proj", "qkv"]})
+    with pytest.raises(ModelSetupError, match=r"LoRA reached the vision tower \(blocks\.0\.attn\.qkv\)"):
+        load_trainee(config, resolve_base(str(tiny_checkpoint), K), start_from=None,
+                     device=torch.device("cpu"), dtype=torch.float32)
+
+
+def test_a_trainable_weight_in_the_frozen_vision_tower_is_refused_naming_it(trainee):
+    from training.model import ModelSetupError, check_vision_tower_frozen
+
+    check_vision_tower_frozen(trainee.qwen)  # a LoRA run's tower is frozen as loaded
+    weight = trainee.qwen.model.visual.blocks[1].mlp.linear_fc2.weight
+    weight.requires_grad_(True)
+    try:
+        with pytest.raises(ModelSetupError, match=r"vision tower weights would train: \['blocks\.1\.mlp\.linear_fc2\.weight'\]"):
+            check_vision_tower_frozen(trainee.qwen)
+    finally:
+        weight.requires_grad_(False)
 
 
 def test_the_defaults_are_the_seeds_hyperparameters():
