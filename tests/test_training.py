@@ -10,12 +10,15 @@ import pytest
 import torch
 
 from planner.grammar import ANSWER_OPEN, THINK_CLOSE, THINK_OPEN
-from planner.modeling import load_planner_model, stop_token_ids
+from planner.modeling import VisualThoughtTokenIds, load_planner_model, stop_token_ids
 from planner.decoding import Decoder
 from training.collator import IGNORE, Collator, load_image
 from training.config import ConfigError, TrainConfig, apply_overrides, load_config
 from training.data import DataError, load_examples
-from training.model import CurriculumModel, load_trainee, pad_states, resolve_base, visual_alignment_loss
+from training.model import (
+    CurriculumModel, ModelSetupError, check_vision_tower_frozen, load_trainee, lora_config, pad_states, resolve_base,
+    visual_alignment_loss,
+)
 from training.targets import build_visual_targets, cache_file, encoder_fingerprint
 
 from test_training_common import ROOT, tiny_config, training_data  # noqa: F401 (fixtures)
@@ -44,9 +47,6 @@ def targets(trainee, training_data, tmp_path_factory):
 @pytest.mark.parametrize("train_embeddings", [False, True])
 @pytest.mark.parametrize("train_vision_tower", [False, True])
 def test_the_adapter_saves_the_vision_tower_and_the_embeddings_only_when_asked(train_embeddings, train_vision_tower):
-    from planner.modeling import VisualThoughtTokenIds
-    from training.model import lora_config
-
     config = TrainConfig(lora={"r": 4, "alpha": 16, "dropout": 0.1, "train_embeddings": train_embeddings},
                          train_vision_tower=train_vision_tower)
     adapter = lora_config(config, VisualThoughtTokenIds(start=7, pad=8, end=9))
@@ -55,13 +55,12 @@ def test_the_adapter_saves_the_vision_tower_and_the_embeddings_only_when_asked(t
     # Without the whole embedding, only the visual-thought rows of it (and of lm_head) train.
     rows = None if train_embeddings else {"embed_tokens": [7, 8, 9], "lm_head": [7, 8, 9]}
     assert adapter.trainable_token_indices == rows
-    assert (adapter.r, adapter.lora_alpha, adapter.lora_dropout, adapter.bias) == (4, 16, 0.1, "none")  # not PEFT's defaults
+    # Not PEFT's defaults, so an argument lora_config forgets to pass shows.
+    assert (adapter.r, adapter.lora_alpha, adapter.lora_dropout, adapter.bias) == (4, 16, 0.1, "none")
     assert "visual" not in str(adapter.target_modules)  # LoRA stays off the tower; a copy of it trains instead
 
 
 def test_a_lora_on_the_vision_tower_is_refused_naming_the_layer(tiny_checkpoint, tmp_path):
-    from training.model import ModelSetupError
-
     # Z_gt is the frozen tower's output: a LoRA on its attention (`qkv` is the tower's name alone) would move it.
     config = TrainConfig(base_model=str(tiny_checkpoint), out=str(tmp_path), lora={"target_modules": ["q_proj", "qkv"]})
     with pytest.raises(ModelSetupError, match=r"LoRA reached the vision tower \(blocks\.0\.attn\.qkv\)"):
@@ -70,13 +69,12 @@ def test_a_lora_on_the_vision_tower_is_refused_naming_the_layer(tiny_checkpoint,
 
 
 def test_a_trainable_weight_in_the_frozen_vision_tower_is_refused_naming_it(trainee):
-    from training.model import ModelSetupError, check_vision_tower_frozen
-
     check_vision_tower_frozen(trainee.qwen)  # a LoRA run's tower is frozen as loaded
     weight = trainee.qwen.model.visual.blocks[1].mlp.linear_fc2.weight
     weight.requires_grad_(True)
     try:
-        with pytest.raises(ModelSetupError, match=r"vision tower weights would train: \['blocks\.1\.mlp\.linear_fc2\.weight'\]"):
+        trained = r"vision tower weights would train: \['blocks\.1\.mlp\.linear_fc2\.weight'\]"
+        with pytest.raises(ModelSetupError, match=trained):
             check_vision_tower_frozen(trainee.qwen)
     finally:
         weight.requires_grad_(False)
