@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from safetensors.torch import load_file
+from transformers import get_cosine_schedule_with_warmup
 
 from planner.grammar import ANSWER_OPEN, THINK_CLOSE, THINK_OPEN
 from planner.modeling import VisualThoughtTokenIds, load_planner_model, stop_token_ids
@@ -16,10 +18,11 @@ from training.collator import IGNORE, Collator, load_image
 from training.config import ConfigError, TrainConfig, apply_overrides, load_config
 from training.data import DataError, load_examples
 from training.model import (
-    CurriculumModel, ModelSetupError, check_vision_tower_frozen, load_trainee, lora_config, pad_states, resolve_base,
+    CurriculumModel, ModelSetupError, check_vision_tower_frozen, is_vision_tower_weight, load_trainee, lora_config, pad_states, resolve_base,
     visual_alignment_loss,
 )
 from training.targets import build_visual_targets, cache_file, encoder_fingerprint
+from training.train import TrainingError, parameter_groups
 
 from test_training_common import ROOT, tiny_config, training_data  # noqa: F401 (fixtures)
 
@@ -80,6 +83,42 @@ def test_a_trainable_weight_in_the_frozen_vision_tower_is_refused_naming_it(trai
         weight.requires_grad_(False)
 
 
+def test_the_vision_towers_copy_trains_at_its_own_rate_through_the_schedule(tiny_checkpoint, tmp_path):
+    config = TrainConfig(base_model=str(tiny_checkpoint), out=str(tmp_path), train_vision_tower=True,
+                         optim={"vision_tower_lr": 2e-4})
+    tower_trainee = load_trainee(config, resolve_base(str(tiny_checkpoint), K), start_from=None,
+                                 device=torch.device("cpu"), dtype=torch.float32)
+    named = tower_trainee.language_model_parameters()
+    copy = {id(p) for p in tower_trainee.qwen.model.visual.modules_to_save["default"].parameters()}
+    frozen = {id(p) for p in tower_trainee.qwen.model.visual.original_module.parameters()}
+
+    (everything,) = parameter_groups(named, 2e-3, None)
+    assert everything["lr"] == 2e-3 and [id(p) for p in everything["params"]] == [id(p) for _, p in named]
+
+    rest, tower = parameter_groups(named, 2e-3, 2e-4)
+    assert {id(p) for p in tower["params"]} == copy and not frozen & {id(p) for p in rest["params"]}
+    assert len(rest["params"]) + len(tower["params"]) == len(named) and rest["params"]  # the LoRA and embeddings
+    optimizer = torch.optim.AdamW([rest, tower])
+    schedule = get_cosine_schedule_with_warmup(optimizer, 2, 10)
+    for _ in range(5):
+        optimizer.step()
+        schedule.step()
+    main_lr, tower_lr = schedule.get_last_lr()
+    assert 0 < main_lr < 2e-3 and tower_lr == pytest.approx(main_lr / 10)
+
+
+def test_the_towers_weights_are_known_by_name_in_a_full_fine_tune(tiny_checkpoint):
+    names = list(load_file(str(tiny_checkpoint / "base" / "model.safetensors")))
+    tower = {n for n in names if n.startswith("model.visual.")}
+    assert tower and len(tower) < len(names)
+    assert {n for n in names if is_vision_tower_weight(n)} == tower
+
+
+def test_a_tower_rate_without_a_trained_tower_is_refused(trainee):
+    with pytest.raises(TrainingError, match="no vision-tower weight trains"):
+        parameter_groups(trainee.language_model_parameters(), 2e-3, 2e-4)
+
+
 def test_the_defaults_are_the_seeds_hyperparameters():
     config = TrainConfig()
     assert (config.lora.r, config.lora.alpha) == (16, 32)
@@ -105,6 +144,9 @@ def test_bad_configs_are_refused_with_the_key_named(tmp_path):
         load_config(bad)
     bad.write_text("num_latent_tokens = 12\n")
     with pytest.raises(ConfigError, match="perfect square"):
+        load_config(bad)
+    bad.write_text("[optim]\nvision_tower_lr = 1e-4\n")  # a rate for a tower that does not train
+    with pytest.raises(ConfigError, match="optim.vision_tower_lr is set but the vision tower does not train"):
         load_config(bad)
     bad.write_text('prompt_style = "text"\n')  # the default stages inject and align: not for text traces
     with pytest.raises(ConfigError, match="text prompt style"):

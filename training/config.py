@@ -59,6 +59,10 @@ class OptimSettings(_Section):
     epochs: float = Field(1.0, gt=0)
     max_steps: Optional[int] = Field(None, ge=1)  # optimizer steps; replaces the epoch count when set
     max_grad_norm: Optional[float] = Field(1.0, gt=0)
+    # The vision tower's learning rate when it trains (train_vision_tower; LoRA: its trained copy), in every stage;
+    # None: the stage's lr. A copy of whole weights at the LoRA's rate moves what the language model reads while the
+    # binding is being learned (docs/training.md, R3T).
+    vision_tower_lr: Optional[float] = Field(None, gt=0)
 
 
 class CheckSettings(_Section):
@@ -149,6 +153,8 @@ class TrainConfig(_Section):
             raise ValueError(f"stage names must be unique, got {names}")
         if not self.stages:
             raise ValueError("at least one stage is needed")
+        if self.optim.vision_tower_lr is not None and not self.train_vision_tower:
+            raise ValueError("optim.vision_tower_lr is set but the vision tower does not train (train_vision_tower = false)")
         for stage in self.stages:
             if self.train_vision_tower and self.full_finetune and stage.needs_visual_targets:
                 raise ValueError(

@@ -226,6 +226,12 @@ def prepare_trainee(
     return Trainee(peft_or_model, qwen, processor, vt_ids, f_phi, config.full_finetune)
 
 
+def is_vision_tower_weight(name: str) -> bool:
+    """A weight of the vision tower by its parameter name: the tower itself in a full fine-tune (``model.visual.…``),
+    its trained copy in a LoRA run (``base_model.model.model.visual.modules_to_save.default.…``)."""
+    return f".{VISION_TOWER}." in f".{name}"
+
+
 def train_vision_tower_copy(peft_model: PeftModel) -> None:
     """A continued adapter that did not train the tower starts to: a trained copy of it joins the adapter's
     ``modules_to_save`` (initialised as the base's tower, which stays frozen beside it for Z_gt)."""

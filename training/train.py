@@ -57,6 +57,7 @@ from .model import (
     BaseSource,
     CurriculumModel,
     Trainee,
+    is_vision_tower_weight,
     link_or_copy_tree,
     load_trainee,
     resolve_base,
@@ -230,7 +231,8 @@ def train_stage(
     parameters = [p for _, p in named_parameters]
     optim = config.optim
     optimizer = torch.optim.AdamW(
-        parameters, lr=config.stage_lr(stage), betas=(optim.beta1, optim.beta2), weight_decay=optim.weight_decay
+        parameter_groups(named_parameters, config.stage_lr(stage), optim.vision_tower_lr),
+        betas=(optim.beta1, optim.beta2), weight_decay=optim.weight_decay,
     )
     world = accelerator.num_processes
     local_accum = optim.grad_accum // world  # this process's micro-batches of each optimizer step
@@ -383,6 +385,20 @@ def micro_batch_schedule(n: int, *, batch_size: int, world: int, rank: int, seed
         out.append(stream[:batch_size])
         stream = stream[batch_size:]
     return out[rank::world]
+
+
+def parameter_groups(
+    named_parameters: Sequence[tuple[str, torch.nn.Parameter]], lr: float, vision_tower_lr: Optional[float]
+) -> list[dict]:
+    """AdamW's groups: everything at the stage's ``lr``; with ``vision_tower_lr``, the vision tower's weights (LoRA: its
+    trained copy) in a second group at that rate. The cosine schedule scales each group's rate by the same factor."""
+    if vision_tower_lr is None:
+        return [{"params": [p for _, p in named_parameters], "lr": lr}]
+    tower = [p for n, p in named_parameters if is_vision_tower_weight(n)]
+    if not tower:
+        raise TrainingError("optim.vision_tower_lr is set but no vision-tower weight trains in this stage")
+    rest = [p for n, p in named_parameters if not is_vision_tower_weight(n)]
+    return [{"params": rest, "lr": lr}, {"params": tower, "lr": vision_tower_lr}]
 
 
 class StopRequest:
