@@ -115,7 +115,8 @@ def test_the_towers_weights_are_known_by_name_in_a_full_fine_tune(tiny_checkpoin
 
 
 def test_a_tower_rate_without_a_trained_tower_is_refused(trainee):
-    with pytest.raises(TrainingError, match="no vision-tower weight trains"):
+    message = r"^optim\.vision_tower_lr is set but no vision-tower weight trains in this stage$"
+    with pytest.raises(TrainingError, match=message):
         parameter_groups(trainee.language_model_parameters(), 2e-3, 2e-4)
 
 
