@@ -3,6 +3,7 @@ cache, Stage 1 injection, what trains, and Stage 2's alignment loss."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from training.model import (
     visual_alignment_loss,
 )
 from training.targets import build_visual_targets, cache_file, encoder_fingerprint
-from training.train import TrainingError, parameter_groups
+from training.train import RunLayout, TrainingError, _check_or_write_run_config, parameter_groups
 
 from test_training_common import ROOT, tiny_config, training_data  # noqa: F401 (fixtures)
 
@@ -112,6 +113,25 @@ def test_the_towers_weights_are_known_by_name_in_a_full_fine_tune(tiny_checkpoin
     tower = {n for n in names if n.startswith("model.visual.")}
     assert tower and len(tower) < len(names)
     assert {n for n in names if is_vision_tower_weight(n)} == tower
+
+
+def test_a_run_resumes_only_with_the_settings_it_started_with(tmp_path):
+    layout = RunLayout(tmp_path / "run-out")
+    config = TrainConfig(out=str(layout.out), optim={"lr": 2e-3})
+    _check_or_write_run_config(layout, config)  # writes it
+    _check_or_write_run_config(layout, config.model_copy(update={"torch_threads": 2}))  # how, not what, it trains
+    with pytest.raises(TrainingError, match=r"holds a run started with other settings \(optim differ\)"):
+        _check_or_write_run_config(layout, TrainConfig(out=str(layout.out), optim={"lr": 1e-3}))
+    # A run whose config predates a key compares as that key's default: it resumes.
+    started = json.loads(layout.config_file.read_text())
+    del started["optim"]["vision_tower_lr"]
+    layout.config_file.write_text(json.dumps(started))
+    _check_or_write_run_config(layout, config)
+    started["optim"]["vision_tower_lr"] = None
+    started["no_such_key"] = 1  # a key this version does not know is named, not a crash
+    layout.config_file.write_text(json.dumps(started))
+    with pytest.raises(TrainingError, match=r"\(no_such_key differ\)"):
+        _check_or_write_run_config(layout, config)
 
 
 def test_a_tower_rate_without_a_trained_tower_is_refused(trainee):

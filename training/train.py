@@ -39,6 +39,7 @@ from typing import Callable, Optional, Sequence
 
 import torch
 from accelerate import Accelerator
+from pydantic import ValidationError
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 from transformers import get_cosine_schedule_with_warmup
@@ -467,6 +468,10 @@ def _check_or_write_run_config(layout: RunLayout, config: TrainConfig, *, write:
     current = config.model_dump(mode="json")
     if layout.config_file.is_file():
         started = json.loads(layout.config_file.read_text())
+        try:  # a run started before a key existed compares as its default, so adding a setting does not orphan runs
+            started = TrainConfig.model_validate(started).model_dump(mode="json")
+        except ValidationError:
+            pass  # a key this version does not know: it is named among the differences below
         changed = sorted(k for k in set(started) | set(current)
                          if k not in RESUMABLE_CHANGES and started.get(k) != current.get(k))
         if changed:
