@@ -116,12 +116,18 @@ def test_the_towers_weights_are_known_by_name_in_a_full_fine_tune(tiny_checkpoin
 
 
 def test_a_run_resumes_only_with_the_settings_it_started_with(tmp_path):
+    fresh = RunLayout(tmp_path / "new" / "run-out")  # no folder yet: the check makes it
+    _check_or_write_run_config(fresh, TrainConfig(out=str(fresh.out)))
+    assert json.loads(fresh.config_file.read_text())["out"] == str(fresh.out)
     layout = RunLayout(tmp_path / "run-out")
+    layout.run.mkdir(parents=True)  # a start that stopped before its config was written
     config = TrainConfig(out=str(layout.out), optim={"lr": 2e-3})
     _check_or_write_run_config(layout, config)  # writes it
     _check_or_write_run_config(layout, config.model_copy(update={"torch_threads": 2}))  # how, not what, it trains
-    with pytest.raises(TrainingError, match=r"holds a run started with other settings \(optim differ\)"):
-        _check_or_write_run_config(layout, TrainConfig(out=str(layout.out), optim={"lr": 1e-3}))
+    refused = (rf"^{layout.out} holds a run started with other settings \(optim, seed differ\); resume it with the "
+               r"same config, or give another --out$")
+    with pytest.raises(TrainingError, match=refused):
+        _check_or_write_run_config(layout, TrainConfig(out=str(layout.out), optim={"lr": 1e-3}, seed=1))
     # A run whose config predates a key compares as that key's default: it resumes.
     started = json.loads(layout.config_file.read_text())
     del started["optim"]["vision_tower_lr"]
