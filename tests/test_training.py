@@ -19,8 +19,8 @@ from training.collator import IGNORE, Collator, load_image
 from training.config import ConfigError, TrainConfig, apply_overrides, load_config
 from training.data import DataError, load_examples
 from training.model import (
-    CurriculumModel, ModelSetupError, check_vision_tower_frozen, is_vision_tower_weight, load_trainee, lora_config, pad_states, resolve_base,
-    visual_alignment_loss,
+    CurriculumModel, ModelSetupError, check_vision_tower_frozen, is_vision_tower_weight, load_trainee, lora_config,
+    pad_states, resolve_base, visual_alignment_loss,
 )
 from training.targets import build_visual_targets, cache_file, encoder_fingerprint
 from training.train import RunLayout, TrainingError, _check_or_write_run_config, parameter_groups

@@ -395,10 +395,11 @@ def parameter_groups(
     trained copy) in a second group at that rate. The cosine schedule scales each group's rate by the same factor."""
     if vision_tower_lr is None:
         return [{"params": [p for _, p in named_parameters], "lr": lr}]
-    tower = [p for n, p in named_parameters if is_vision_tower_weight(n)]
+    tower, rest = [], []
+    for name, p in named_parameters:
+        (tower if is_vision_tower_weight(name) else rest).append(p)
     if not tower:
         raise TrainingError("optim.vision_tower_lr is set but no vision-tower weight trains in this stage")
-    rest = [p for n, p in named_parameters if not is_vision_tower_weight(n)]
     return [{"params": rest, "lr": lr}, {"params": tower, "lr": vision_tower_lr}]
 
 
