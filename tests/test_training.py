@@ -161,6 +161,16 @@ def test_the_defaults_are_the_seeds_hyperparameters():
     assert eight_b.optim == optim and eight_b.lora.r == 16 and eight_b.num_latent_tokens == 16
 
 
+TRAINING_CONFIGS = sorted(p for p in (ROOT / "configs").rglob("*.toml") if p.name != "pipeline.toml")
+
+
+@pytest.mark.parametrize("path", TRAINING_CONFIGS, ids=lambda p: str(p.relative_to(ROOT / "configs")))
+def test_every_prepared_config_still_loads(path):
+    # The experiments' headers are how their numbers in docs/training.md are reproduced; a key renamed or refused
+    # later must fail here, not an hour into someone's rerun.
+    assert load_config(path).name
+
+
 def test_bad_configs_are_refused_with_the_key_named(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\n[optim]\nlearning_rate = 1e-4\n')
